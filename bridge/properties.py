@@ -1,0 +1,86 @@
+"""Blender properties: `Object.sdvae` (age, identity code, model id, detail image) and the add-on preferences."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, FloatProperty, IntProperty, PointerProperty,
+                       StringProperty)
+
+ADDON_PACKAGE = __package__.rpartition(".")[0]  # bl_ext.<repo>.sdvae: never hard-coded
+
+AGE_MIN_TRAINED, AGE_MAX_TRAINED = 16.0, 68.0
+
+
+def _update_subdivision(self, context):
+    from .face_object import set_subdivision
+
+    set_subdivision(self.id_data, self.subdivision_level)
+
+
+def _update_strength(self, context):
+    from .face_object import set_strength
+
+    set_strength(self.id_data, self.detail_strength)
+
+
+class SDVAE_PG_float(bpy.types.PropertyGroup):
+    """One latent coordinate (a collection keeps codes of any length; vector properties stop at 32)."""
+
+    value: FloatProperty(name="Value")
+
+
+class SDVAE_PG_object(bpy.types.PropertyGroup):
+    is_face: BoolProperty(name="SDVAE face", description="This object was made by Add SDVAE Face", default=False)
+    model_id: StringProperty(name="Face model", description="The large-scale face model the mesh comes from")
+    checkpoint: StringProperty(name="Detail model", description="Name or path of the SDVAE checkpoint",
+                               default="default")
+    age_years: FloatProperty(
+        name="Age", description="Apparent age in years (16-68 is the trained range; outside it is extrapolation)",
+        default=30.0, min=0.0, max=110.0, soft_min=10.0, soft_max=90.0, subtype="TIME_ABSOLUTE", unit="NONE")
+    identity_code: CollectionProperty(type=SDVAE_PG_float, name="Identity code",
+                                      description="The SDVAE identity latent code of this face")
+    image: PointerProperty(type=bpy.types.Image, name="Detail map",
+                           description="Float image (mm) that the Displace modifier reads")
+    subdivision_level: IntProperty(name="Subdivision", description="Subdivision Surface level under the detail",
+                                   default=1, min=0, max=4, update=_update_subdivision)
+    detail_strength: FloatProperty(name="Strength", description="Multiplier of the detail map (1 = its millimetres)",
+                                   default=1.0, soft_min=0.0, soft_max=3.0, update=_update_strength)
+
+
+class SDVAE_AddonPreferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_PACKAGE
+
+    ict_facekit_path: StringProperty(
+        name="ICT-FaceKit", subtype="FILE_PATH",
+        description="FaceXModel folder or its .tar.xz archive (empty: $SDVAE_ICT_FACEKIT, then the user cache)")
+
+    def draw(self, context):
+        from ..sdvae_addon.errors import SdvaeError
+        from ..sdvae_addon.facemodel import ict
+
+        layout = self.layout
+        layout.prop(self, "ict_facekit_path")
+        try:
+            located = ict.locate_ict(self.ict_facekit_path or None)
+            layout.label(text=f"Face model: {located.path} ({located.how})", icon="CHECKMARK")
+        except SdvaeError as e:
+            col = layout.column()
+            col.label(text="Face model not found", icon="ERROR")
+            col.label(text=str(e)[:200])
+
+
+classes = (SDVAE_PG_float, SDVAE_PG_object, SDVAE_AddonPreferences)
+
+
+def register_props():
+    bpy.types.Object.sdvae = PointerProperty(type=SDVAE_PG_object)
+
+
+def unregister_props():
+    del bpy.types.Object.sdvae
+
+
+def preferences(context=None):
+    context = context or bpy.context
+    addon = context.preferences.addons.get(ADDON_PACKAGE)
+    return addon.preferences if addon is not None else None

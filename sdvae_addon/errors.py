@@ -1,0 +1,31 @@
+"""Typed, user-facing errors: every layer (CLI, Blender operators) catches `SdvaeError` and shows its message."""
+
+from __future__ import annotations
+
+
+class SdvaeError(Exception):
+    """Base class of every error this project raises on purpose; the message says what to do."""
+
+
+class AssetError(SdvaeError):
+    """A required asset (face model, checkpoint) is missing, incomplete or corrupt."""
+
+
+class InputFileError(SdvaeError):
+    """A user-supplied file cannot be read or does not hold what it should."""
+
+
+class ShapeError(SdvaeError):
+    """An array has the wrong shape, dtype or values (NaN, out of range)."""
+
+
+class CheckpointError(SdvaeError):
+    """A model checkpoint is missing, corrupt, truncated or does not match its configuration."""
+
+
+class MissingDependencyError(SdvaeError):
+    """An optional Python package is needed for this feature and is not installed."""
+
+
+class DownloadError(SdvaeError):
+    """A download failed (offline, wrong checksum); the message says how to provide the file locally."""

@@ -1,0 +1,1 @@
+"""Large-scale face models (ICT-FaceKit, FaceScape bilinear): topology, UVs, landmarks and vertices()."""
