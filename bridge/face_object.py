@@ -95,7 +95,8 @@ def assign_materials(ob, model) -> None:
     for key, (color, rough) in _MATERIALS.items():
         name = f"SDVAE {key}"
         mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
-        mat.use_nodes = True
+        if mat.node_tree is None:  # Blender 5 materials come with nodes; use_nodes goes away in 6.0
+            mat.use_nodes = True
         bsdf = mat.node_tree.nodes.get("Principled BSDF")
         if bsdf is not None:
             bsdf.inputs["Base Color"].default_value = color
@@ -146,7 +147,7 @@ def read_map(img: bpy.types.Image) -> np.ndarray:
     w, h = img.size
     px = np.empty(w * h * 4, dtype=np.float32)
     img.pixels.foreach_get(px)
-    return px.reshape(h, w, 4)[..., :3].mean(-1)
+    return px.reshape(h, w, 4)[..., :3].astype(np.float64).mean(-1).astype(np.float32)
 
 
 def add_detail_modifiers(ob, img, level: int, strength: float = 1.0) -> None:

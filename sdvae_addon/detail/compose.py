@@ -37,7 +37,7 @@ class _Np:
 
     @staticmethod
     def acos(x):
-        return np.arccos(np.clip(x, -1.0, 1.0))
+        return _acos_approx(np.abs(np.clip(x, -1.0, 1.0)), np.sqrt, x < 0, np.where)
 
     @staticmethod
     def scatter_add(values, index, size):
@@ -72,8 +72,11 @@ class _Torch:
 
     @staticmethod
     def acos(x):
-        # Clamp inside (-1, 1): acos' gradient is infinite at the ends (degenerate, zero-angle corners).
-        return x.clamp(-1.0 + 1e-7, 1.0 - 1e-7).acos()
+        import torch
+
+        # Clamp inside (-1, 1): the gradient is infinite at the ends (degenerate, zero-angle corners).
+        m = x.clamp(-1.0 + 1e-7, 1.0 - 1e-7)
+        return _acos_approx(m.abs(), torch.sqrt, m < 0, torch.where)
 
     @staticmethod
     def scatter_add(values, index, size):
@@ -100,6 +103,12 @@ class _Torch:
         return x.to(torch.long)
 
 
+def _acos_approx(m, sqrt, negative, where):
+    """Blender's `safe_acos_approx` (max error 4.5e-5 rad), which weights its vertex normals: m = |x| <= 1."""
+    a = sqrt(1.0 - m) * (1.5707963267 + m * (-0.213300989 + m * (0.077980478 + m * -0.02164095)))
+    return where(negative, np.pi - a, a)
+
+
 def _xp(*arrays):
     return _Torch if any(is_torch(a) for a in arrays) else _Np
 
@@ -112,6 +121,7 @@ class CornerIndex:
     prev_verts: np.ndarray  # (C,) vertex of the previous corner in its polygon
     next_verts: np.ndarray  # (C,) vertex of the next corner in its polygon
     poly: np.ndarray  # (C,) polygon of each corner
+    first_verts: np.ndarray  # (C,) first vertex of the corner's polygon (a local origin for Newell's sum)
     num_polygons: int
 
     @classmethod
@@ -122,20 +132,23 @@ class CornerIndex:
         local = np.arange(len(topology.corner_verts)) - offsets[:-1][poly]
         start, n = offsets[:-1][poly], sizes[poly]
         cv = topology.corner_verts.astype(np.int64)
-        return cls(cv, cv[start + (local - 1) % n], cv[start + (local + 1) % n], poly, len(sizes))
+        return cls(cv, cv[start + (local - 1) % n], cv[start + (local + 1) % n], poly, cv[start], len(sizes))
 
 
 def face_normals(vertices, corners: CornerIndex):
     """(..., F, 3) unit polygon normals (Newell's method; equals Blender's for triangles and quads)."""
     xp = _xp(vertices)
-    v = vertices[..., corners.verts, :]
-    vn = vertices[..., corners.next_verts, :]
+    # Relative to each polygon's first vertex: Newell's sum on absolute float32 positions loses precision.
+    origin = vertices[..., corners.first_verts, :]
+    v = vertices[..., corners.verts, :] - origin
+    vn = vertices[..., corners.next_verts, :] - origin
     area2 = xp.scatter_add(xp.cross(v, vn), corners.poly, corners.num_polygons)  # (..., F, 3), twice the area
     return area2 / xp.where(xp.norm(area2) > 0, xp.norm(area2), 1.0 + 0 * xp.norm(area2))
 
 
 def vertex_normals(vertices, topology: FaceTopology | CornerIndex):
-    """(..., V, 3) unit vertex normals: face normals weighted by the corner angle, as Blender computes them.
+    """(..., V, 3) unit vertex normals: face normals weighted by the corner angle, as Blender computes them
+    (including its polynomial approximation of acos).
 
     Args:
         vertices: (..., V, 3) any length unit.

@@ -168,9 +168,9 @@ class BilinearFaceModel(FaceModel):
         dtype = dtype or torch.float32
         key = (str(device), dtype)
         if key not in self._torch_cache:
+            arrays = (self.neutral_cm, self.identity_basis_cm, self.expression_basis_mean_cm, self.expression_core_cm)
             self._torch_cache[key] = tuple(
-                torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)
-                for a in (self.neutral_cm, self.identity_basis_cm, self.expression_basis_mean_cm, self.expression_core_cm)
+                torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype) for a in arrays
             )
         return self._torch_cache[key]
 
@@ -407,11 +407,17 @@ def _landmarks(lm, num_vertices: int, base: int | None, path: Path):
         raise InputFileError(
             f"{path}: lm_list_v16 has {lm.size} entries; expected {NUM_LANDMARKS} Multi-PIE landmark vertex indices"
         )
+    has_zero, has_v = bool((lm == 0).any()), bool((lm == num_vertices).any())
     if base is not None:
         rule = "given by the caller"
-    elif (lm == num_vertices).any():
+    elif has_zero and has_v:
+        raise InputFileError(
+            f"{path}: lm_list_v16 holds both 0 and V={num_vertices}, so it is neither 0-based nor 1-based for this "
+            "mesh: the landmarks belong to another model or the file is damaged"
+        )
+    elif has_v:
         base, rule = 1, f"an index equals V={num_vertices}, so the list is 1-based"
-    elif (lm == 0).any():
+    elif has_zero:
         base, rule = 0, "an index is 0, so the list is 0-based"
     else:
         base, rule = 0, "no index is 0 or V; 0-based assumed, as FaceScape's toolkit indexes with it directly"
