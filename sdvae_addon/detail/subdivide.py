@@ -421,6 +421,8 @@ def subdivide(
         for key, rule in (("pos", _SMOOTH), ("uv", uv_rule)):
             m = meshes[key]
             mats[key] = _refine_matrix(m, rule) @ mats[key]
+            if key == "pos":
+                mats["weight"] = _refine_matrix(m, _LINEAR) @ mats["weight"]
             grid_q[key], new_face_q, new_rot_q = _refine_grids(grid_q[key], face_q, rot_q, m)
             if level == 1:  # an n-gon corner's ptex: (corner, next edge, face point, previous edge)
                 g = [ids[key][ng_corner], m.num_verts + m.corner_edges[ng_corner]]
@@ -429,12 +431,88 @@ def subdivide(
             else:
                 grid_n[key], new_face_n, new_rot_n = _refine_grids(grid_n[key], face_n, rot_n, m)
             meshes[key] = _refine_topology(m)
-        mats["weight"] = _refine_matrix(m0 if level == 1 else meshes_prev, _LINEAR) @ mats["weight"]
         face_q, rot_q = new_face_q, new_rot_q
         if level > 1:
             face_n, rot_n = new_face_n, new_rot_n
-        meshes_prev = meshes["pos"]
     if limit_surface:
         mats["pos"] = _limit_matrix(meshes["pos"], _SMOOTH) @ mats["pos"]
         mats["uv"] = _limit_matrix(meshes["uv"], uv_rule) @ mats["uv"]
     return _blender_layout(topology, m0, levels, meshes["pos"].num_verts, mats, grid_q, grid_n, quad_faces, ngon_faces)
+
+
+def _blender_layout(topology, m0, levels, num_refined, mats, grid_q, grid_n, quad_faces, ngon_faces) -> Subdivision:
+    """Permute the refined vertices into Blender's order and build the subdivided polygons from the ptex grids."""
+    V, E, edges, ce = m0.num_verts, len(m0.edges), m0.edges, m0.corner_edges
+    cv, off = m0.corner_verts, m0.offsets
+    sizes = np.diff(off)
+    res, r = 2**levels + 1, 2 ** (levels - 1) + 1  # grid points per side of a quad's ptex, of an n-gon's ptexes
+    inner_count = np.where(sizes == 4, (res - 2) ** 2, 1 + sizes * (r - 1) * (r - 2))
+    inner_start = V + E * (res - 2) + np.cumsum(inner_count) - inner_count
+    num_out = int(V + E * (res - 2) + inner_count.sum())
+    # Blender ids on each quad's grid (y, x): corners, edge vertices along the four sides, then the inner rows.
+    c = [off[quad_faces] + k for k in range(4)]
+    k = np.arange(1, res - 1)[None, :]
+    bq = np.empty((len(quad_faces), res, res), dtype=np.int64)
+    bq[:, 0, 0], bq[:, 0, -1], bq[:, -1, -1], bq[:, -1, 0] = (cv[ci] for ci in c)
+    bq[:, 0, 1:-1] = _edge_vertex(edges, ce[c[0]][:, None], cv[c[0]][:, None], k, V, res)
+    bq[:, 1:-1, -1] = _edge_vertex(edges, ce[c[1]][:, None], cv[c[1]][:, None], k, V, res)
+    bq[:, -1, 1:-1] = _edge_vertex(edges, ce[c[2]][:, None], cv[c[2]][:, None], res - 1 - k, V, res)
+    bq[:, 1:-1, 0] = _edge_vertex(edges, ce[c[3]][:, None], cv[c[3]][:, None], res - 1 - k, V, res)
+    inner = np.arange((res - 2) ** 2).reshape(res - 2, res - 2)
+    bq[:, 1:-1, 1:-1] = inner_start[quad_faces, None, None] + inner
+    # ... and on each n-gon corner's ptex: (0,0) the corner, u along the next edge, v along the previous one,
+    # (1,1) the face centre; a ptex owns its u=1 line, its v=1 line is the previous ptex's u=1 line.
+    n = np.repeat(sizes[ngon_faces], sizes[ngon_faces])
+    corner = np.concatenate([np.arange(off[f], off[f + 1]) for f in ngon_faces]) if len(ngon_faces) else n
+    local = corner - np.repeat(off[ngon_faces], sizes[ngon_faces])
+    prev = corner - local + (local - 1) % np.maximum(n, 1)
+    start = np.repeat(inner_start[ngon_faces], sizes[ngon_faces])[:, None]
+    per_ptex = (r - 1) * (r - 2)
+    k = np.arange(1, r)[None, :]
+    bn = np.empty((len(corner), r, r), dtype=np.int64)
+    bn[:, 0, 0] = cv[corner]
+    bn[:, 0, 1:] = _edge_vertex(edges, ce[corner][:, None], cv[corner][:, None], k, V, res)
+    bn[:, 1:, 0] = _edge_vertex(edges, ce[prev][:, None], cv[corner][:, None], k, V, res)
+    bn[:, -1, -1] = start[:, 0]
+    if r >= 3:
+        own = np.arange(per_ptex).reshape(r - 2, r - 1)
+        bn[:, 1:-1, 1:] = (start + 1 + local[:, None] * per_ptex)[:, :, None] + own
+        prev_local = ((local - 1) % np.maximum(n, 1))[:, None]
+        bn[:, -1, 1:-1] = start + 1 + prev_local * per_ptex + np.arange(r - 2)[None, :] * (r - 1) + (r - 2)
+    perm = np.full(num_out, -1, dtype=np.int64)
+    perm[:V] = np.arange(V)  # loose vertices keep their place
+    perm[bq] = grid_q["pos"]
+    perm[bn] = grid_n["pos"]
+    if num_refined != num_out or (perm < 0).any():
+        raise ShapeError("internal error: the refined mesh does not map onto Blender's vertex layout")
+    # Polygons, grouped by coarse polygon in order.
+    face_count = np.where(sizes == 4, (res - 1) ** 2, sizes * (r - 1) ** 2)
+    face_start = np.cumsum(face_count) - face_count
+    out_v = np.empty(4 * int(face_count.sum()), dtype=np.int64)
+    out_uv = np.empty_like(out_v)
+    cells = _quad_cells(res)
+    slots = 4 * face_start[quad_faces, None] + np.arange(4 * len(cells))
+    out_v[slots] = _cell_corners(bq, cells).reshape(len(quad_faces), -1)
+    out_uv[slots] = _cell_corners(grid_q["uv"], cells).reshape(len(quad_faces), -1)
+    ptex_start = np.cumsum(sizes[ngon_faces]) - sizes[ngon_faces]
+    for size in np.unique(sizes[ngon_faces]):
+        sel = sizes[ngon_faces] == size
+        faces, ptex = ngon_faces[sel], ptex_start[sel, None] + np.arange(size)
+        cells = _ngon_cells(int(size), r)
+        slots = 4 * face_start[faces, None] + np.arange(4 * len(cells))
+        out_v[slots] = _cell_corners(bn[ptex], cells).reshape(len(faces), -1)
+        out_uv[slots] = _cell_corners(grid_n["uv"][ptex], cells).reshape(len(faces), -1)
+    vertex_matrix = mats["pos"][perm].astype(np.float32)
+    weight_matrix = mats["weight"][perm].astype(np.float32)
+    uv_matrix = mats["uv"].tocsr().astype(np.float32)
+    for mat in (vertex_matrix, weight_matrix, uv_matrix):
+        mat.eliminate_zeros()
+    uvs = np.asarray(uv_matrix @ topology.uvs.astype(np.float64), dtype=np.float32)
+    out = FaceTopology(
+        corner_verts=out_v.astype(np.int32),
+        poly_offsets=np.arange(0, len(out_v) + 1, 4, dtype=np.int32),
+        uvs=uvs,
+        corner_uvs=out_uv.astype(np.int32),
+    )
+    log.debug("subdivided %d -> %d vertices, %d polygons (level %d)", V, num_out, out.num_polygons, levels)
+    return Subdivision(vertex_matrix, uv_matrix, weight_matrix, out, levels)
