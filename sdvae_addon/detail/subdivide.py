@@ -43,10 +43,12 @@ BLENDER_SETTINGS = {
     "use_custom_normals": False,
 }
 UV_SMOOTH_MODES = ("PRESERVE_BOUNDARIES", "NONE")
+BOUNDARY_SMOOTH_MODES = ("ALL", "PRESERVE_CORNERS")
 MAX_LEVELS = 6
 
 # Vertex rules of one refinement step.
 _SMOOTH = "smooth"  # Catmull-Clark, boundaries as smooth creases (positions, boundary_smooth='ALL')
+_CORNERS = "corners"  # as _SMOOTH, but vertices of a single polygon on the boundary stay fixed ('PRESERVE_CORNERS')
 _LINEAR_BOUNDARY = "linear_boundary"  # smooth inside, boundary vertices fixed, boundary edges linear (UVs)
 _LINEAR = "linear"  # bilinear everywhere (vertex-group weights, uv_smooth='NONE')
 
@@ -191,7 +193,7 @@ def _vertex_classes(m: _Mesh):
     v_faces = np.bincount(m.corner_verts, minlength=m.num_verts)
     interior = (v_bnd == 0) & ~v_bad & (valence == v_faces) & (valence >= 2)
     crease = (v_bnd == 2) & ~v_bad & (valence == v_faces + 1)
-    return valence, interior, crease, e_faces
+    return valence, interior, crease, e_faces, v_faces
 
 
 def _refine_matrix(m: _Mesh, rule: str) -> sp.csr_matrix:
@@ -206,7 +208,7 @@ def _refine_matrix(m: _Mesh, rule: str) -> sp.csr_matrix:
     if rule == _LINEAR:
         emat = _csr([eidx, eidx], [e0, e1], [np.full(E, 0.5)] * 2, (E, V))
         return sp.vstack([sp.identity(V, format="csr"), emat, fmat]).tocsr()
-    valence, interior, crease, e_faces = _vertex_classes(m)
+    valence, interior, crease, e_faces, v_faces = _vertex_classes(m)
     # Edge points: smooth (ends + adjacent face points) / 4 on two-face edges, else the midpoint.
     smooth_e = e_faces == 2
     w_end = np.where(smooth_e, 0.25, 0.5)
@@ -215,11 +217,11 @@ def _refine_matrix(m: _Mesh, rule: str) -> sp.csr_matrix:
     # Vertex points. Interior valence n: (n-2)/n v + sum(edge neighbours)/n^2 + sum(face points)/n^2.
     n = valence.astype(np.float64)
     inv_n2 = np.where(interior, 1.0 / np.maximum(n, 1) ** 2, 0.0)
-    if rule == _SMOOTH:
-        fixed = ~interior & ~crease
-    else:  # _LINEAR_BOUNDARY: every boundary vertex stays where it is
-        fixed = ~interior
+    if rule == _LINEAR_BOUNDARY:  # every boundary vertex stays where it is
         crease = np.zeros_like(crease)
+    elif rule == _CORNERS:
+        crease &= v_faces >= 2
+    fixed = ~interior & ~crease
     self_w = np.where(interior, (n - 2) / np.maximum(n, 1), 0.0) + np.where(crease, 0.75, 0.0) + fixed
     bnd_e = e_faces == 1
     w01 = inv_n2[e0] + np.where(bnd_e & crease[e0], 0.125, 0.0)  # weight of e1 in row e0
@@ -231,22 +233,35 @@ def _refine_matrix(m: _Mesh, rule: str) -> sp.csr_matrix:
     return sp.vstack([vmat, emat, fmat]).tocsr()
 
 
-def _limit_matrix(m: _Mesh, rule: str) -> sp.csr_matrix:
-    """(V, V) float64 limit-point masks of a quad mesh (where refined vertices converge under more steps)."""
+def _limit_matrix(m: _Mesh, rule: str, corner_steps: int) -> sp.csr_matrix:
+    """(V, V) float64 limit-point masks of a quad mesh, as Blender's OpenSubdiv patches evaluate them.
+
+    A smooth boundary vertex of a single polygon is not taken to its limit: Blender's patch there evaluates to the
+    vertex after `corner_steps` more refinement steps (the modifier's `quality` minus the levels; measured).
+    """
     V = m.num_verts
     if rule == _LINEAR:
         return sp.identity(V, format="csr")
-    valence, interior, crease, e_faces = _vertex_classes(m)
+    valence, interior, crease, e_faces, v_faces = _vertex_classes(m)
     if rule == _LINEAR_BOUNDARY:
         crease = np.zeros_like(crease)
+    elif rule == _CORNERS:
+        crease &= v_faces >= 2
+    # Boundary rows (self, each boundary neighbour): the limit (4, 1) / 6, or the corner's refined position.
+    wv, wn = np.where(crease, 4 / 6, 0.0), np.where(crease, 1 / 6, 0.0)
+    state = np.eye(3)  # the vertex and its two boundary neighbours, over (vertex, neighbour a, neighbour b)
+    for _ in range(max(corner_steps, 0)):
+        state = np.stack([(6 * state[0] + state[1] + state[2]) / 8, (state[0] + state[1]) / 2, (state[0] + state[2]) / 2])
+    corner = crease & (v_faces == 1)
+    wv, wn = np.where(corner, state[0, 0], wv), np.where(corner, state[0, 1], wn)
     n = valence.astype(np.float64)
-    # Interior: (n^2 v + 4 sum(edge neighbours) + sum(diagonals)) / (n (n + 5)); crease: (e_a + 4 v + e_b) / 6.
+    # Interior: (n^2 v + 4 sum(edge neighbours) + sum(diagonals)) / (n (n + 5)).
     den = np.where(interior, n * (n + 5), 1.0)
-    self_w = np.where(interior, n * n / den, 0.0) + np.where(crease, 4 / 6, 0.0) + (~interior & ~crease)
+    self_w = np.where(interior, n * n / den, 0.0) + wv + (~interior & ~crease)
     e0, e1 = m.edges[:, 0], m.edges[:, 1]
     bnd_e = e_faces == 1
-    w01 = np.where(interior[e0], 4 / den[e0], 0.0) + np.where(bnd_e & crease[e0], 1 / 6, 0.0)
-    w10 = np.where(interior[e1], 4 / den[e1], 0.0) + np.where(bnd_e & crease[e1], 1 / 6, 0.0)
+    w01 = np.where(interior[e0], 4 / den[e0], 0.0) + np.where(bnd_e & crease[e0], wn[e0], 0.0)
+    w10 = np.where(interior[e1], 4 / den[e1], 0.0) + np.where(bnd_e & crease[e1], wn[e1], 0.0)
     cv = m.corner_verts
     diag = cv[np.repeat(m.offsets[:-1], 4) + (np.arange(len(cv)) + 2) % 4]
     wd = np.where(interior[cv], 1 / den[cv], 0.0)
@@ -371,6 +386,8 @@ def subdivide(
     edges: np.ndarray | None = None,
     limit_surface: bool = False,
     uv_smooth: str = "PRESERVE_BOUNDARIES",
+    boundary_smooth: str = "ALL",
+    quality: int = 3,
 ) -> Subdivision:
     """Catmull-Clark subdivision matrices of a polygon mesh, laid out like Blender's Subsurf modifier output.
 
@@ -381,6 +398,8 @@ def subdivide(
         edges: (E, 2) the Blender mesh's edges in its order; None uses `mesh_edges(topology)`.
         limit_surface: evaluate on the limit surface (Blender's `use_limit_surface=True`), else the refined points.
         uv_smooth: 'PRESERVE_BOUNDARIES' (Blender's default) or 'NONE' (linear UVs).
+        boundary_smooth: 'ALL' (Blender's default) or 'PRESERVE_CORNERS' (single-polygon boundary vertices pinned).
+        quality: the modifier's `quality`; only used with `limit_surface` (exact for levels <= quality).
     Returns:
         a Subdivision with (V', V) vertex and weight matrices, the (T', T) uv matrix and the subdivided topology.
     """
@@ -398,7 +417,10 @@ def subdivide(
     if levels == 0:
         eye = sp.identity(V, dtype=np.float32, format="csr")
         return Subdivision(eye, sp.identity(T, dtype=np.float32, format="csr"), eye, topology, 0)
+    if boundary_smooth not in BOUNDARY_SMOOTH_MODES:
+        raise ShapeError(f"boundary_smooth must be one of {BOUNDARY_SMOOTH_MODES}, got {boundary_smooth!r}")
     uv_rule = _LINEAR_BOUNDARY if uv_smooth == "PRESERVE_BOUNDARIES" else _LINEAR
+    pos_rule = _SMOOTH if boundary_smooth == "ALL" else _CORNERS
     fvar, fvar_uv = _fvar_ids(topology)
     m0 = _Mesh.build(cv, off, V, edges)
     meshes = {"pos": m0, "uv": _Mesh.build(fvar, off, int(fvar.max()) + 1)}
@@ -418,7 +440,7 @@ def subdivide(
     grid_n: dict[str, np.ndarray] = {}
     face_n, rot_n = ng_corner[:, None, None], np.zeros((len(ng_corner), 1, 1), dtype=np.int64)
     for level in range(1, levels + 1):
-        for key, rule in (("pos", _SMOOTH), ("uv", uv_rule)):
+        for key, rule in (("pos", pos_rule), ("uv", uv_rule)):
             m = meshes[key]
             mats[key] = _refine_matrix(m, rule) @ mats[key]
             if key == "pos":
@@ -435,8 +457,8 @@ def subdivide(
         if level > 1:
             face_n, rot_n = new_face_n, new_rot_n
     if limit_surface:
-        mats["pos"] = _limit_matrix(meshes["pos"], _SMOOTH) @ mats["pos"]
-        mats["uv"] = _limit_matrix(meshes["uv"], uv_rule) @ mats["uv"]
+        mats["pos"] = _limit_matrix(meshes["pos"], pos_rule, quality - levels) @ mats["pos"]
+        mats["uv"] = _limit_matrix(meshes["uv"], uv_rule, quality - levels) @ mats["uv"]
     return _blender_layout(topology, m0, levels, meshes["pos"].num_verts, mats, grid_q, grid_n, quad_faces, ngon_faces)
 
 
