@@ -8,7 +8,10 @@ VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.toml)
 ZIP := dist/sdvae-$(VERSION).zip
 SRC := $(shell git ls-files '*.py' '*.toml' 2>/dev/null | grep -v '^tests/')
 
-.PHONY: venv build test demo clean lint
+# The face model: the shared archive where there is one (tests and CI), else the upstream download.
+ICT_ARCHIVE ?= $(wildcard ../shared/assets/ict-facekit/FaceXModel.tar.xz)
+
+.PHONY: venv build test demo facemodel clean lint
 
 venv: $(STAMP)
 
@@ -25,7 +28,10 @@ $(ZIP): $(STAMP) $(SRC)
 test: $(ZIP)
 	SDVAE_EXTENSION_ZIP=$(ZIP) $(PY) -m pytest -q tests $(PYTEST_ARGS)
 
-demo: $(ZIP)
+facemodel: $(STAMP)
+	$(PY) -m sdvae_addon fetch ict-facekit $(if $(ICT_ARCHIVE),--from-file $(ICT_ARCHIVE))
+
+demo: $(ZIP) facemodel
 	$(PY) scripts/demo.py --zip $(ZIP) --out out/demo
 
 lint: $(STAMP)

@@ -19,7 +19,7 @@ SUBSURF_SETTINGS = {"use_limit_surface": False, "uv_smooth": "PRESERVE_BOUNDARIE
 
 # Simple preview materials by the model's material groups (ICT's `usemtl` names).
 _MATERIALS = {
-    "skin": ((0.80, 0.57, 0.47, 1.0), 0.45),
+    "skin": ((0.62, 0.42, 0.34, 1.0), 0.5),
     "sclera": ((0.85, 0.83, 0.80, 1.0), 0.1),
     "iris": ((0.20, 0.12, 0.07, 1.0), 0.1),
     "teeth": ((0.85, 0.82, 0.72, 1.0), 0.3),
@@ -111,7 +111,28 @@ def assign_materials(ob, model) -> None:
     if groups is None or poly_groups is None:
         return
     lut = np.array([order.index(_GROUP_TO_MATERIAL.get(g, "skin")) for g in groups] + [0], dtype=np.int32)
-    ob.data.polygons.foreach_set("material_index", lut[poly_groups])
+    index = lut[poly_groups]
+    index[_cornea_polygons(model)] = order.index("overlay")
+    ob.data.polygons.foreach_set("material_index", index)
+
+
+def _cornea_polygons(model) -> np.ndarray:
+    """Sclera polygons in front of the iris: ICT's sclera mesh is a closed ball, so its front hides the iris."""
+    groups, poly_groups = model.meta["groups"], model.meta["poly_groups"]
+    topo = model.topology
+    centroids = np.add.reduceat(model.neutral_cm[topo.corner_verts], topo.poly_offsets[:-1], axis=0)
+    centroids /= topo.polygon_sizes[:, None]
+    out = np.zeros(len(poly_groups), dtype=bool)
+    for sclera, iris in (("M_ScleraLeft", "M_IrisLeft"), ("M_ScleraRight", "M_IrisRight")):
+        if sclera not in groups or iris not in groups:
+            continue
+        iris_c = centroids[poly_groups == groups.index(iris)]
+        centre = iris_c.mean(0)
+        radius = 0.85 * np.percentile(np.linalg.norm(iris_c[:, :2] - centre[:2], axis=1), 95)
+        is_sclera = poly_groups == groups.index(sclera)
+        near_axis = np.linalg.norm(centroids[:, :2] - centre[:2], axis=1) < radius
+        out |= is_sclera & near_axis & (centroids[:, 2] > centre[2])  # +Z is out of the face
+    return out
 
 
 def new_detail_image(name: str, size: int) -> bpy.types.Image:

@@ -135,3 +135,19 @@ def test_test_pattern_operator_and_poll(clean_scene):
     from sdvae_addon.detail.patterns import gaussian_bump
 
     np.testing.assert_allclose(px.reshape(256, 256, 4)[..., 0], gaussian_bump(256, (0.5, 0.5), 0.02, 0.3), atol=1e-7)
+
+
+def test_registered_in_add_menu_and_sidebar(addon):
+    funcs = bpy.types.VIEW3D_MT_mesh_add._dyn_ui_initialize()
+    assert addon.panels.menu_func_add_mesh in funcs
+    panel = bpy.types.VIEW3D_PT_sdvae_face
+    assert (panel.bl_space_type, panel.bl_region_type, panel.bl_category) == ("VIEW_3D", "UI", "SDVAE")
+
+
+def test_disable_and_enable_again(addon):
+    import addon_utils
+
+    addon_utils.disable("bl_ext.user_default.sdvae")
+    assert not hasattr(bpy.ops.sdvae, "add_face") or not hasattr(bpy.types.Object, "sdvae")
+    addon_utils.enable("bl_ext.user_default.sdvae", default_set=True)
+    assert hasattr(bpy.types.Object, "sdvae") and bpy.ops.sdvae.add_face.poll()

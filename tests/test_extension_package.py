@@ -1,0 +1,42 @@
+"""The extension zip: the manifest validates, tests and dev files stay out, the version lives in the manifest only."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_manifest_validates_with_blender_cli():
+    import bpy  # noqa: F401  (puts bl_pkg on sys.path)
+    import bl_pkg.bl_extension_cli as cli
+
+    assert cli.cli_extension_handler(["validate", str(ROOT)]) in (0, None)
+
+
+def test_zip_contents(extension_zip):
+    names = zipfile.ZipFile(extension_zip).namelist()
+    assert "blender_manifest.toml" in names and "__init__.py" in names
+    for required in ("sdvae_addon/facemodel/ict.py", "sdvae_addon/detail/compose.py", "operators/add_face.py",
+                     "panels/sidebar.py", "bridge/face_object.py"):
+        assert required in names, required
+    for name in names:
+        assert not name.startswith(("tests/", "tools/", "scripts/", ".ci/", "docs/", ".venv/", "dist/")), name
+        assert "__pycache__" not in name and not name.endswith((".zip", ".blend")), name
+    manifest = tomllib.loads(zipfile.ZipFile(extension_zip).read("blender_manifest.toml").decode())
+    assert manifest["license"] == ["SPDX:GPL-3.0-or-later"] and "files" in manifest["permissions"]
+
+
+def test_version_lives_in_manifest_only():
+    version = tomllib.loads((ROOT / "blender_manifest.toml").read_text())["version"]
+    from sdvae_addon import version as core_version
+
+    assert core_version() == version
+    pattern = re.compile(r"""(__version__|bl_info|version\s*=\s*["']\d+\.\d+)""")
+    for p in ROOT.rglob("*.py"):
+        if ".venv" in p.parts or "tests" in p.parts:
+            continue
+        assert not pattern.search(p.read_text()), f"{p} defines a version; it belongs in blender_manifest.toml"
