@@ -7,8 +7,8 @@ Module level stays free of bpy and heavy imports: pytest imports this file while
 def register():
     import bpy
 
-    from .bridge import properties
     from . import operators, panels
+    from .bridge import properties
 
     for cls in (*properties.classes, *operators.classes, *panels.classes):
         bpy.utils.register_class(cls)
@@ -19,8 +19,8 @@ def register():
 def unregister():
     import bpy
 
-    from .bridge import assets, properties
     from . import operators, panels
+    from .bridge import assets, properties
 
     bpy.types.VIEW3D_MT_mesh_add.remove(panels.menu_func_add_mesh)
     properties.unregister_props()

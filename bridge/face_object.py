@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import numpy as np
 import bpy
+import numpy as np
 
 from ..sdvae_addon.errors import ShapeError
 from . import units

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import (BoolProperty, CollectionProperty, FloatProperty, IntProperty, PointerProperty,
-                       StringProperty)
+from bpy.props import BoolProperty, CollectionProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 ADDON_PACKAGE = __package__.rpartition(".")[0]  # bl_ext.<repo>.sdvae: never hard-coded
 

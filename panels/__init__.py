@@ -2,4 +2,6 @@
 
 from .sidebar import VIEW3D_PT_sdvae_face, menu_func_add_mesh
 
+__all__ = ["classes", "menu_func_add_mesh"]
+
 classes = (VIEW3D_PT_sdvae_face,)

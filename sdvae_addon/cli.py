@@ -81,6 +81,19 @@ def cmd_fetch(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    import importlib
+
+    mod = importlib.import_module(f".bench.{args.name}", __package__)
+    result = mod.run(repeat=args.repeat)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for k, v in result.items():
+            print(f"{k:36s} {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m sdvae_addon",
                                  description="SDVAE facial detail for Blender: command-line tools of the core.")
@@ -100,6 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from-file", metavar="ARCHIVE", help="use a local archive instead of downloading")
     p.add_argument("--force", action="store_true", help="reinstall even if a verified copy is installed")
     p.set_defaults(func=cmd_fetch)
+
+    p = sub.add_parser("bench", help="measure and print figures (medians)",
+                       description="facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "
+                                   "detail composition, numpy and torch; medians over --repeat runs.")
+    p.add_argument("name", choices=["facemodel"])
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--repeat", type=int, default=5, help="runs per timing (median reported)")
+    p.set_defaults(func=cmd_bench)
     return ap
 
 

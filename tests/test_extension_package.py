@@ -11,8 +11,11 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_manifest_validates_with_blender_cli():
-    import bpy  # noqa: F401  (puts bl_pkg on sys.path)
-    import bl_pkg.bl_extension_cli as cli
+    import importlib
+
+    import bpy  # noqa: F401  (puts Blender's bundled add-ons, bl_pkg among them, on sys.path)
+
+    cli = importlib.import_module("bl_pkg.bl_extension_cli")
 
     assert cli.cli_extension_handler(["validate", str(ROOT)]) in (0, None)
 

@@ -126,7 +126,8 @@ def test_truncated_obj(ict_folder, tmp_path, monkeypatch):
     data = (ict_folder / "identity003.obj").read_bytes()
     (folder / "identity003.obj").unlink()
     (folder / "identity003.obj").write_bytes(data[: len(data) // 5])
-    with pytest.raises(InputFileError, match=r"identity003.obj(: vertex line \d+ has \d numbers| has \d+ vertices, expected 26719)"):
+    damaged = r"identity003.obj(: vertex line \d+ has \d numbers| has \d+ vertices, expected 26719)"
+    with pytest.raises(InputFileError, match=damaged):
         ict.load_ict(folder)
 
 

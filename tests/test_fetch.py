@@ -6,12 +6,11 @@ import io
 import tarfile
 
 import pytest
+from conftest import ICT_ARCHIVE
 
 from sdvae_addon.errors import AssetError, DownloadError
 from sdvae_addon.facemodel import fetch, ict
 from sdvae_addon.facemodel.ict_checksums import ICT_FACEKIT_SHA256
-
-from conftest import ICT_ARCHIVE
 
 
 def test_checksums_embedded_match_shared_list():

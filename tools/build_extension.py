@@ -19,10 +19,11 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def extension_cli():
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="sdvae-build-"))
-    import bpy  # noqa: F401  (puts Blender's bundled add-ons on sys.path)
-    import bl_pkg.bl_extension_cli as cli
+    import importlib
 
-    return cli
+    import bpy  # noqa: F401  (puts Blender's bundled add-ons, bl_pkg among them, on sys.path)
+
+    return importlib.import_module("bl_pkg.bl_extension_cli")
 
 
 def build(output_dir: Path) -> Path:

@@ -32,6 +32,17 @@ from ..facemodel.base import FaceTopology, is_torch
 
 log = logging.getLogger(__name__)
 
+# The Subsurf modifier settings `subdivide`'s defaults reproduce (Blender's own defaults; creases off so that crease
+# data added by hand cannot break the match).
+SUBSURF_SETTINGS = {
+    "subdivision_type": "CATMULL_CLARK",
+    "use_limit_surface": True,
+    "quality": 3,
+    "uv_smooth": "PRESERVE_BOUNDARIES",
+    "boundary_smooth": "ALL",
+    "use_creases": False,
+    "use_custom_normals": False,
+}
 UV_SMOOTH_MODES = ("PRESERVE_BOUNDARIES", "NONE")
 BOUNDARY_SMOOTH_MODES = ("ALL", "PRESERVE_CORNERS")
 MAX_LEVELS = 6
@@ -263,7 +274,9 @@ def _limit_matrix(m: _Mesh, rule: str, corner_steps: int) -> sp.csr_matrix:
         crease &= v_faces >= 2
     state = np.eye(3)  # a boundary vertex and its two boundary neighbours over (vertex, neighbour a, neighbour b)
     for _ in range(max(corner_steps, 0)):
-        state = np.stack([(6 * state[0] + state[1] + state[2]) / 8, (state[0] + state[1]) / 2, (state[0] + state[2]) / 2])
+        state = np.stack(
+            [(6 * state[0] + state[1] + state[2]) / 8, (state[0] + state[1]) / 2, (state[0] + state[2]) / 2]
+        )
     corner = crease & (v_faces == 1)
     w_self = np.where(corner, state[0, 0], np.where(crease, 4 / 6, 0.0))  # the crease limit is (1, 4, 1) / 6
     w_side = np.where(corner, state[0, 1], np.where(crease, 1 / 6, 0.0))
@@ -417,8 +430,15 @@ def _check(topology: FaceTopology, num_vertices: int, levels: int) -> None:
     if len(cv) and (cv.min() < 0 or cv.max() >= num_vertices):
         raise ShapeError(f"corner_verts index vertices outside 0..{num_vertices - 1} (num_vertices={num_vertices})")
     uvs, cu = np.asarray(topology.uvs), np.asarray(topology.corner_uvs)
-    if uvs.ndim != 2 or uvs.shape[1] != 2 or cu.shape != cv.shape or (len(cu) and not 0 <= cu.min() <= cu.max() < len(uvs)):
-        raise ShapeError(f"uvs must be (T, 2) and corner_uvs ({len(cv)},) indices into them, got {uvs.shape}, {cu.shape}")
+    if (
+        uvs.ndim != 2
+        or uvs.shape[1] != 2
+        or cu.shape != cv.shape
+        or (len(cu) and not 0 <= cu.min() <= cu.max() < len(uvs))
+    ):
+        raise ShapeError(
+            f"uvs must be (T, 2) and corner_uvs ({len(cv)},) indices into them, got {uvs.shape}, {cu.shape}"
+        )
     if (cv == cv[_next_corner(off)]).any():
         raise ShapeError("a polygon uses the same vertex twice in a row (a degenerate edge): clean the mesh first")
 
@@ -429,7 +449,7 @@ def subdivide(
     levels: int,
     *,
     edges: np.ndarray | None = None,
-    limit_surface: bool = False,
+    limit_surface: bool = True,
     quality: int = 3,
     uv_smooth: str = "PRESERVE_BOUNDARIES",
     boundary_smooth: str = "ALL",
@@ -514,6 +534,8 @@ def subdivide(
     for mat in (vertex_matrix, weight_matrix, uv_matrix):
         mat.eliminate_zeros()
     uvs = np.asarray(uv_matrix @ np.asarray(topology.uvs, dtype=np.float64), dtype=np.float32)
-    out = FaceTopology(out_v.astype(np.int32), np.arange(0, len(out_v) + 1, 4, dtype=np.int32), uvs, out_uv.astype(np.int32))
+    out = FaceTopology(
+        out_v.astype(np.int32), np.arange(0, len(out_v) + 1, 4, dtype=np.int32), uvs, out_uv.astype(np.int32)
+    )
     log.debug("subdivided %d -> %d vertices, %d polygons (level %d)", V, num_out, out.num_polygons, levels)
     return Subdivision(vertex_matrix, uv_matrix, weight_matrix, out, levels)
