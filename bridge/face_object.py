@@ -5,6 +5,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from ..sdvae_addon.detail.subdivide import SUBSURF_SETTINGS, mesh_edges
 from ..sdvae_addon.errors import ShapeError
 from . import units
 
@@ -14,8 +15,6 @@ SUBSURF_NAME = "SDVAE Subdivision"
 DISPLACE_NAME = "SDVAE Detail"
 BASIS_KEY = "Basis"
 
-# Subsurf settings under which the core's subdivision (sdvae_addon.detail.subdivide) reproduces Blender's.
-SUBSURF_SETTINGS = {"use_limit_surface": False, "uv_smooth": "PRESERVE_BOUNDARIES", "boundary_smooth": "ALL"}
 
 # Simple preview materials by the model's material groups (ICT's `usemtl` names).
 _MATERIALS = {
@@ -45,15 +44,20 @@ def build_mesh(name: str, model, identity=None, scene=None) -> bpy.types.Mesh:
     topo = model.topology
     base_cm = model.vertices(identity)
     me = bpy.data.meshes.new(name)
+    # Edges in the core's order: Blender's subdivided vertex order follows the edge order, and an order Blender
+    # computes itself depends on its thread count.
+    edges = mesh_edges(topo)
     me.vertices.add(model.num_vertices)
+    me.edges.add(len(edges))
     me.loops.add(len(topo.corner_verts))
     me.polygons.add(topo.num_polygons)
     me.vertices.foreach_set("co", units.cm_to_blender(base_cm, sl).ravel())
+    me.edges.foreach_set("vertices", edges.astype(np.int32).ravel())
     me.loops.foreach_set("vertex_index", topo.corner_verts.astype(np.int32))
     me.polygons.foreach_set("loop_start", topo.poly_offsets[:-1].astype(np.int32))
     uv = me.uv_layers.new(name=UV_LAYER)
     uv.data.foreach_set("uv", topo.uvs[topo.corner_uvs].astype(np.float32).ravel())
-    me.update()
+    me.update(calc_edges=True)
     if me.validate(verbose=False):
         raise ShapeError(f"the face model {model.name} produced an invalid mesh (Blender had to correct it)")
     me.shade_smooth()

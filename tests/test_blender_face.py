@@ -99,6 +99,24 @@ def test_core_composition_matches_blender_level0(clean_scene, addon, ict_model):
     assert err_mm < 1e-4, err_mm
 
 
+def test_core_composition_matches_blender_level1(clean_scene, addon, ict_model):
+    from sdvae_addon.detail.compose import compose_detail
+    from sdvae_addon.detail.patterns import uv_grid
+    from sdvae_addon.detail.subdivide import subdivide
+
+    ob = add_face(1)
+    pattern = uv_grid(256)
+    addon.bridge.face_object.write_map(ob.sdvae.image, pattern)
+    blender = evaluated(ob)[0]
+    sub = subdivide(ict_model.topology, ict_model.num_vertices, 1)
+    core = compose_detail(ict_model.vertices(), ict_model.topology, pattern, ict_model.skin_mask(), subdivision=sub)
+    core_m = addon.bridge.units.cm_to_blender(core.vertices_cm)
+    assert core_m.shape == blender.shape == (106117, 3)
+    err_mm = np.abs(core_m - blender).max() * 1000
+    print(f"level-1 core vs Blender: {err_mm:.2e} mm")
+    assert err_mm < 1e-3, err_mm
+
+
 def test_map_survives_save_and_reload(clean_scene, addon, tmp_path):
     from sdvae_addon.detail.patterns import gaussian_bump
 

@@ -1,20 +1,12 @@
 """Catmull-Clark subdivision as sparse matrices that reproduce Blender's Subdivision Surface modifier.
 
-Matched against Blender 5.0.1 (OpenSubdiv): vertex positions, vertex order, polygon order, corner order and UVs.
-Blender lays the subdivided mesh out per ptex face (`blenkernel/intern/subdiv_foreach.cc`), straight from the coarse
-mesh at every level (level 2 is not level 1 applied twice):
-
-- vertices: the V coarse vertices (same indices), then 2**levels - 1 per coarse edge in edge order, running from
-  `edges[e, 0]` to `edges[e, 1]`, then each coarse polygon's inner vertices in polygon order;
-- polygons: quads grouped by coarse polygon; each quad's corners follow its ptex grid (u,v), (u+1,v), (u+1,v+1), (u,v+1).
-
-So the vertex order depends on the coarse mesh's edge order: pass the Blender mesh's edges, or build the Blender mesh
-with `from_pydata(verts, mesh_edges(topology), faces)`, which keeps explicit edges in the given order.
-
-Modifier settings reproduced (`subdivide` arguments in brackets): `use_limit_surface` True or False [limit_surface],
-`quality` [quality; exact for levels <= quality], `uv_smooth` 'PRESERVE_BOUNDARIES' or 'NONE', `boundary_smooth`
-'ALL' or 'PRESERVE_CORNERS', no creases. Vertex-group weights are interpolated linearly (bilinearly per ptex face)
-by the modifier, so they use `weight_matrix`, not `vertex_matrix`.
+Matched against Blender 5.0.1: positions, vertex, polygon and corner order, UVs and vertex-group weights. Blender lays
+the result out per ptex face straight from the coarse mesh (`blenkernel/intern/subdiv_foreach.cc`; level 2 is not
+level 1 applied twice): the V coarse vertices first, then 2**levels - 1 vertices per coarse edge in edge order (from
+`edges[e, 0]` to `edges[e, 1]`), then each polygon's inner vertices; quads grouped by coarse polygon, each quad's
+corners in its ptex grid's order (u,v), (u+1,v), (u+1,v+1), (u,v+1). The vertex order thus depends on the coarse
+edge order: pass the Blender mesh's edges, or build it with `from_pydata(verts, mesh_edges(topology), faces)`.
+Vertex-group weights are interpolated linearly (bilinearly per ptex face), hence `weight_matrix`.
 """
 
 from __future__ import annotations
@@ -32,17 +24,11 @@ from ..facemodel.base import FaceTopology, is_torch
 
 log = logging.getLogger(__name__)
 
-# The Subsurf modifier settings `subdivide`'s defaults reproduce (Blender's own defaults; creases off so that crease
-# data added by hand cannot break the match).
-SUBSURF_SETTINGS = {
-    "subdivision_type": "CATMULL_CLARK",
-    "use_limit_surface": True,
-    "quality": 3,
-    "uv_smooth": "PRESERVE_BOUNDARIES",
-    "boundary_smooth": "ALL",
-    "use_creases": False,
-    "use_custom_normals": False,
-}
+# The Subsurf modifier settings `subdivide`'s defaults reproduce: Blender's defaults, creases off (so that creases
+# added by hand cannot break the match).
+SUBSURF_SETTINGS = {"subdivision_type": "CATMULL_CLARK", "use_limit_surface": True, "quality": 3,
+                    "uv_smooth": "PRESERVE_BOUNDARIES", "boundary_smooth": "ALL", "use_creases": False,
+                    "use_custom_normals": False}  # fmt: skip
 UV_SMOOTH_MODES = ("PRESERVE_BOUNDARIES", "NONE")
 BOUNDARY_SMOOTH_MODES = ("ALL", "PRESERVE_CORNERS")
 MAX_LEVELS = 6
@@ -77,6 +63,7 @@ class Subdivision:
 
     def apply_weights(self, weights):
         """Subdivided per-vertex scalars such as vertex-group weights: (..., V) -> (..., V'), numpy or torch."""
+        weights = weights if is_torch(weights) else np.asarray(weights)
         return _apply(self.weight_matrix, weights[..., None], "weight", self._torch_cache)[..., 0]
 
 
@@ -140,12 +127,8 @@ def mesh_edges(topology: FaceTopology, num_maps: int = 1) -> np.ndarray:
     table order, where num_maps = min(8, CPU threads) rounded down to a power of two: that order depends on the
     machine, so build Blender meshes with explicit edges (`num_maps=1`) or pass the mesh's own edges.
     """
-    corner_verts, offsets = topology.corner_verts, topology.poly_offsets
-    sizes = np.diff(offsets)
-    start = np.repeat(offsets[:-1], sizes)
-    local = np.arange(len(corner_verts)) - start
-    a = corner_verts[start + (local - 1) % np.repeat(sizes, sizes)]
-    b = corner_verts
+    b = np.asarray(topology.corner_verts)
+    a = b[_prev_corner(np.asarray(topology.poly_offsets))]
     low, high = np.minimum(a, b).astype(np.int64), np.maximum(a, b).astype(np.int64)
     first = np.sort(np.unique(low << 32 | high, return_index=True)[1])
     edges = np.stack([low[first], high[first]], axis=1)
@@ -158,6 +141,12 @@ def _next_corner(offsets: np.ndarray) -> np.ndarray:
     nxt = np.arange(1, offsets[-1] + 1)
     nxt[offsets[1:] - 1] = offsets[:-1]
     return nxt
+
+
+def _prev_corner(offsets: np.ndarray) -> np.ndarray:
+    prev = np.arange(-1, offsets[-1] - 1)
+    prev[offsets[:-1]] = offsets[1:] - 1
+    return prev
 
 
 def _edge_keys(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -198,8 +187,7 @@ class _Mesh:
         V, E, C = self.num_verts, len(self.edges), len(self.corner_verts)
         sizes = np.diff(self.offsets)
         face = V + E + np.repeat(np.arange(len(sizes)), sizes)
-        prev = np.arange(C) - 1
-        prev[self.offsets[:-1]] = self.offsets[1:] - 1
+        prev = _prev_corner(self.offsets)
         cv, ce, pe = self.corner_verts, self.corner_edges, self.corner_edges[prev]
         quads = np.stack([cv, V + ce, face, V + pe], axis=1)
         # Child edges: 2e = (edges[e, 0], edge point), 2e+1 = (edge point, edges[e, 1]); 2E+c = (edge c point, face).
@@ -210,15 +198,16 @@ class _Mesh:
         corner_edges = np.stack([side(ce), 2 * E + np.arange(C), 2 * E + prev, side(pe)], axis=1)
         return _Mesh(quads.reshape(-1), np.arange(0, 4 * C + 1, 4), V + E + len(sizes), edges, corner_edges.reshape(-1))
 
-    def classes(self):
-        """Per vertex: valence, interior, smooth-boundary (crease) flags and face count; per edge: face count."""
+    def classes(self, rule: str):
+        """Per vertex: valence, interior and smooth-boundary (crease) flags, face count; per edge: face count."""
         e_faces = np.bincount(self.corner_edges, minlength=len(self.edges))
         valence = np.bincount(self.edges.ravel(), minlength=self.num_verts)
         v_bnd = np.bincount(self.edges[e_faces == 1].ravel(), minlength=self.num_verts)
         v_bad = np.bincount(self.edges[e_faces > 2].ravel(), minlength=self.num_verts) > 0  # non-manifold: fixed
         v_faces = np.bincount(self.corner_verts, minlength=self.num_verts)
         interior = (v_bnd == 0) & ~v_bad & (valence == v_faces) & (valence >= 2)
-        crease = (v_bnd == 2) & ~v_bad & (valence == v_faces + 1)
+        crease = (v_bnd == 2) & ~v_bad & (valence == v_faces + 1) & (rule != _LINEAR_BOUNDARY)
+        crease &= (v_faces >= 2) | (rule != _CORNERS)
         return valence, interior, crease, v_faces, e_faces
 
 
@@ -236,11 +225,7 @@ def _refine_matrix(m: _Mesh, rule: str) -> sp.csr_matrix:
     if rule == _LINEAR:
         emat = _csr([eidx, eidx], [e0, e1], [np.full(E, 0.5)] * 2, (E, V))
         return sp.vstack([sp.identity(V, format="csr"), emat, fmat]).tocsr()
-    valence, interior, crease, v_faces, e_faces = m.classes()
-    if rule == _LINEAR_BOUNDARY:
-        crease = np.zeros_like(crease)
-    elif rule == _CORNERS:
-        crease &= v_faces >= 2
+    valence, interior, crease, v_faces, e_faces = m.classes(rule)
     # Edge points: (two ends + two face points) / 4 on edges between two polygons, else the midpoint.
     w_end = np.where(e_faces == 2, 0.25, 0.5)
     w_face = np.where(e_faces == 2, 0.25, 0.0)[m.corner_edges]
@@ -267,16 +252,11 @@ def _limit_matrix(m: _Mesh, rule: str, corner_steps: int) -> sp.csr_matrix:
     V = m.num_verts
     if rule == _LINEAR:
         return sp.identity(V, format="csr")
-    valence, interior, crease, v_faces, e_faces = m.classes()
-    if rule == _LINEAR_BOUNDARY:
-        crease = np.zeros_like(crease)
-    elif rule == _CORNERS:
-        crease &= v_faces >= 2
+    valence, interior, crease, v_faces, e_faces = m.classes(rule)
     state = np.eye(3)  # a boundary vertex and its two boundary neighbours over (vertex, neighbour a, neighbour b)
     for _ in range(max(corner_steps, 0)):
-        state = np.stack(
-            [(6 * state[0] + state[1] + state[2]) / 8, (state[0] + state[1]) / 2, (state[0] + state[2]) / 2]
-        )
+        v, a, b = state
+        state = np.stack([(6 * v + a + b) / 8, (v + a) / 2, (v + b) / 2])
     corner = crease & (v_faces == 1)
     w_self = np.where(corner, state[0, 0], np.where(crease, 4 / 6, 0.0))  # the crease limit is (1, 4, 1) / 6
     w_side = np.where(corner, state[0, 1], np.where(crease, 1 / 6, 0.0))
@@ -340,8 +320,7 @@ def _fvar_ids(topology: FaceTopology) -> tuple[np.ndarray, np.ndarray]:
     exact equality here) and whose polygons have the same UV winding, whatever their uv indices.
     """
     uv = np.ascontiguousarray(topology.uvs[topology.corner_uvs], dtype=np.float32) + np.float32(0)  # no -0.0
-    prev = np.arange(len(uv)) - 1
-    prev[topology.poly_offsets[:-1]] = topology.poly_offsets[1:] - 1
+    prev = _prev_corner(np.asarray(topology.poly_offsets))
     uv64 = uv.astype(np.float64)
     cross = (uv64[:, 0] - uv64[prev, 0]) * (uv64[:, 1] + uv64[prev, 1])
     winding = np.add.reduceat(cross, topology.poly_offsets[:-1]) > 0
@@ -430,15 +409,9 @@ def _check(topology: FaceTopology, num_vertices: int, levels: int) -> None:
     if len(cv) and (cv.min() < 0 or cv.max() >= num_vertices):
         raise ShapeError(f"corner_verts index vertices outside 0..{num_vertices - 1} (num_vertices={num_vertices})")
     uvs, cu = np.asarray(topology.uvs), np.asarray(topology.corner_uvs)
-    if (
-        uvs.ndim != 2
-        or uvs.shape[1] != 2
-        or cu.shape != cv.shape
-        or (len(cu) and not 0 <= cu.min() <= cu.max() < len(uvs))
-    ):
-        raise ShapeError(
-            f"uvs must be (T, 2) and corner_uvs ({len(cv)},) indices into them, got {uvs.shape}, {cu.shape}"
-        )
+    bad_uv = uvs.ndim != 2 or uvs.shape[1] != 2 or cu.shape != cv.shape
+    if bad_uv or (len(cu) and not 0 <= cu.min() <= cu.max() < len(uvs)):
+        raise ShapeError(f"uvs must be (T, 2) and corner_uvs ({len(cv)},) index them, got {uvs.shape}, {cu.shape}")
     if (cv == cv[_next_corner(off)]).any():
         raise ShapeError("a polygon uses the same vertex twice in a row (a degenerate edge): clean the mesh first")
 
@@ -466,6 +439,10 @@ def subdivide(
         quality: the modifier's `quality`, used with limit_surface (matches Blender for levels <= quality).
         uv_smooth: the modifier's `uv_smooth`, 'PRESERVE_BOUNDARIES' (default) or 'NONE'.
         boundary_smooth: the modifier's `boundary_smooth`, 'ALL' (default) or 'PRESERVE_CORNERS'.
+
+    Verified against Blender 5.0.1 on closed and open meshes of triangles, quads and a pentagon, UV seams, and on
+    ICT-FaceKit (levels 1 and 2, relative position error <= 5e-7). Not verified: non-manifold edges or vertices,
+    inconsistently wound neighbours, creases; loose edges are rejected.
     """
     _check(topology, num_vertices, levels)
     if uv_smooth not in UV_SMOOTH_MODES or boundary_smooth not in BOUNDARY_SMOOTH_MODES:
@@ -493,7 +470,7 @@ def subdivide(
     sizes = np.diff(off)
     quads, ngons = np.flatnonzero(sizes == 4), np.flatnonzero(sizes != 4)
     corner = np.flatnonzero(np.repeat(sizes != 4, sizes))  # the corners of the n-gons, whose ptexes are quads
-    prev = np.where(np.isin(corner, off[:-1]), np.repeat(off[1:] - 1, sizes)[corner], corner - 1)
+    prev = _prev_corner(off)[corner]
     # Ptex grids: one per quad from level 0, one per n-gon corner from level 1 (after the first split).
     stacks = [({k: c[off[quads, None, None] + np.array([[0, 1], [3, 2]])] for k, c in ids.items()},
                quads[:, None, None], np.zeros((len(quads), 1, 1), dtype=np.int64))]  # fmt: skip

@@ -1,0 +1,1 @@
+"""The synthetic facial-detail corpus (known identity, expression, age), its preprocessing, storage and FaceScape."""

@@ -1,0 +1,106 @@
+"""Facial anatomy in the detail map's UV space, derived from the face model (never hand-typed pixel positions).
+
+Landmarks are the model's 68 Multi-PIE landmark vertices projected through their UVs; masks are the model's face
+polygons rasterised into the unit tile; the skin's scale (mm of skin per texel) comes from the neutral mesh.
+Map convention: (H, W) arrays, row 0 = v 0, texel centres at ((i + 0.5)/W, (j + 0.5)/H).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from PIL import Image, ImageDraw
+from scipy import ndimage
+
+from ..facemodel.base import FaceModel
+
+# Multi-PIE 68-point indices (the subject's right is image left; in ICT's UV the subject's right is low u).
+JAW = slice(0, 17)
+BROW_R, BROW_L = slice(17, 22), slice(22, 27)
+NOSE_BRIDGE, NOSE_BASE = slice(27, 31), slice(31, 36)
+EYE_R, EYE_L = slice(36, 42), slice(42, 48)
+LIPS_OUTER, LIPS_INNER = slice(48, 60), slice(60, 68)
+NARROW_FACE_LAST_VERTEX = 6705  # ICT: vertices 0-6705 are the narrow face area (forehead to chin, ear to ear)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class UVAnatomy:
+    size: int
+    landmarks_uv: np.ndarray  # (68, 2) UV of the Multi-PIE landmarks
+    face_mask: np.ndarray  # (H, W) float32 in [0, 1]: the narrow face area, soft edge (where details live)
+    skin_mask: np.ndarray  # (H, W) bool: every face polygon of the unit tile (the map may be non-zero here)
+    mm_per_texel: np.ndarray  # (H, W) float32: skin length per texel on the neutral face (smoothed, filled)
+    hairline_v: float  # v of the forehead's top (the face area's highest point near the midline)
+
+    def uv_grid(self) -> tuple[np.ndarray, np.ndarray]:
+        c = (np.arange(self.size, dtype=np.float32) + 0.5) / self.size
+        u, v = np.meshgrid(c, c)
+        return u, v
+
+    def lm(self, i) -> np.ndarray:
+        """UV of landmark i, or the mean UV of a slice / list of landmarks."""
+        pts = self.landmarks_uv[i]
+        return pts if pts.ndim == 1 else pts.mean(0)
+
+
+def rasterize_polygons(uvs_per_poly: list[np.ndarray], size: int, supersample: int = 4) -> np.ndarray:
+    """(H, W) coverage in [0, 1] of UV polygons (row 0 = v 0), by supersampled filling."""
+    s = size * supersample
+    img = Image.new("L", (s, s), 0)
+    draw = ImageDraw.Draw(img)
+    for poly in uvs_per_poly:
+        # texel centres sit at integer coordinates in PIL's convention; PIL's row 0 is our row 0 (v = 0)
+        draw.polygon([(float(u * s - 0.5), float(v * s - 0.5)) for u, v in poly], fill=255)
+    a = np.asarray(img, dtype=np.float32) / 255.0
+    return a.reshape(size, supersample, size, supersample).mean((1, 3))
+
+
+def uv_anatomy(model: FaceModel, size: int = 256) -> UVAnatomy:
+    """The UV anatomy of a face model at a map size (about 0.3 s; cache the result)."""
+    topo = model.topology
+    uv_vert = topo.vertex_uvs(model.num_vertices)
+    landmarks_uv = uv_vert[model.landmark_vertices].astype(np.float32)
+    polys = topo.polygons()
+    corner_uv = topo.uvs[topo.corner_uvs]
+    poly_uv = np.split(corner_uv, topo.poly_offsets[1:-1])
+    in_tile = [p for p in range(len(polys)) if ((poly_uv[p] >= 0) & (poly_uv[p] <= 1)).all()]
+    skin_set = np.zeros(model.num_vertices, bool)
+    skin_set[model.skin_vertices] = True
+    face_polys = [p for p in in_tile if skin_set[polys[p]].all()]
+    narrow = [p for p in face_polys if polys[p].max() <= NARROW_FACE_LAST_VERTEX]
+    skin_mask = rasterize_polygons([poly_uv[p] for p in face_polys], size) > 0.5
+    narrow_cov = rasterize_polygons([poly_uv[p] for p in narrow], size)
+    # A soft edge (about 3 texels) so generated detail fades out instead of stopping at a polygon border.
+    inside = ndimage.binary_erosion(narrow_cov > 0.5, iterations=1)
+    dist = ndimage.distance_transform_edt(inside)
+    face_mask = np.clip(dist / 3.0, 0.0, 1.0).astype(np.float32)
+
+    # Skin scale: mesh edge length (cm) over UV edge length (texels), splatted per polygon centre and smoothed.
+    scale = np.zeros((size, size), np.float64)
+    weight = np.zeros((size, size), np.float64)
+    v_cm = model.neutral_cm
+    for p in face_polys:
+        idx = polys[p]
+        e3d = np.linalg.norm(v_cm[np.roll(idx, -1)] - v_cm[idx], axis=1).sum() * 10.0  # mm
+        puv = poly_uv[p]
+        e2d = np.linalg.norm(np.roll(puv, -1, axis=0) - puv, axis=1).sum() * size  # texels
+        if e2d <= 1e-9:
+            continue
+        cu, cv = puv.mean(0)
+        i, j = min(int(cu * size), size - 1), min(int(cv * size), size - 1)
+        scale[j, i] += e3d / e2d
+        weight[j, i] += 1
+    num = ndimage.gaussian_filter(scale, 3)
+    den = ndimage.gaussian_filter(weight, 3)
+    mm_per_texel = np.where(den > 1e-6, num / np.maximum(den, 1e-12), np.nan)
+    fill = np.nanmedian(mm_per_texel)
+    mm_per_texel = np.nan_to_num(mm_per_texel, nan=fill).astype(np.float32)
+
+    # The forehead's top: the highest-v UV of face-area vertices within the brows' u range.
+    face_idx = np.arange(0, NARROW_FACE_LAST_VERTEX + 1)
+    fu, fv = uv_vert[face_idx, 0], uv_vert[face_idx, 1]
+    brow_u = landmarks_uv[17:27, 0]
+    near_mid = (fu > brow_u.min()) & (fu < brow_u.max()) & np.isfinite(fv)
+    hairline_v = float(np.nanmax(fv[near_mid]))
+    return UVAnatomy(size, landmarks_uv, face_mask, skin_mask, mm_per_texel, hairline_v)

@@ -1,0 +1,211 @@
+"""The synthetic detail generator: any identity, at any expression code and any age (ground truth on demand).
+
+    map_mm = face_mask · highpass( Σ_f A_f · L_f  +  Σ_g r_g(age) · S_g  +  pores + micro-relief + moles )
+
+L_f are an identity's dynamic wrinkle families drawn at unit depth (`families.py`), A_f their depth for an expression
+code and an age: A_f = gain_f · (g(W_f · code) · (0.5 + 0.8 a) + persist_f · a^1.5) with a = (age − 16)/52, so
+dynamic depth depends on the person and on age, and old faces keep their wrinkles at rest. S_g are the identity's
+static fine lines in four onset-age groups (they appear one group after another as the person ages); pores deepen
+with age. Every random choice comes from numpy's SeedSequence((seed, identity)), so a corpus is reproducible.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import ShapeError
+from ..facemodel.base import FaceModel
+from . import families as fam
+from .anatomy import UVAnatomy, uv_anatomy
+from .preprocess import highpass
+from .wrinkles import Furrow, band_noise, bumps, draw_furrows, pores, smooth_warp
+
+AGE_MIN, AGE_MAX = 16.0, 68.0
+STATIC_GROUPS = 4
+GLOBAL_GAIN = 1.0  # calibrated so corpus statistics match real FaceScape maps (see `corpus.stats`)
+
+
+def age_factor(age: float) -> float:
+    """0 at 16, 1 at 68; extrapolates linearly beyond (clamped at 0 below 16)."""
+    return max((float(age) - AGE_MIN) / (AGE_MAX - AGE_MIN), 0.0)
+
+
+def activation_curve(x: np.ndarray) -> np.ndarray:
+    """Wrinkles need some muscle effort before they show and saturate at strong effort."""
+    x = np.clip(x, 0.0, 1.6)
+    return (x**1.4 / (0.25 + x**1.4) * 1.25).astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Identity:
+    """One synthetic person: drawn once, rendered at any expression and age."""
+
+    index: int
+    seed: int
+    age: float  # the age this identity has in the corpus (any age can be rendered)
+    layers: np.ndarray  # (F, H, W) dynamic families at unit depth
+    gain: np.ndarray  # (F,) person-specific depth of each family
+    persist: np.ndarray  # (F,) how much of each family stays at rest in old age
+    static: np.ndarray  # (G, H, W) static fine lines per onset group
+    onsets: np.ndarray  # (G,) onset age of each static group
+    pores: np.ndarray  # (H, W) pores and micro-relief at age 16
+    moles: np.ndarray  # (H, W)
+    guide: np.ndarray  # (H, W) float32 in [0, 1]: a texture-like guide image (pigment) for alignment
+
+
+class DetailGenerator:
+    """Renders detail maps for a face model's UV layout (one per model and map size; cheap to keep)."""
+
+    def __init__(self, model: FaceModel, size: int = 256):
+        if size < 32:
+            raise ShapeError(f"map size must be at least 32 texels, got {size}")
+        self.model = model
+        self.size = size
+        self.anatomy: UVAnatomy = uv_anatomy(model, size)
+        self.names = model.expression_names
+        self.drivers = fam.driver_matrix(self.names)  # (F, E)
+        self.family_names = fam.FAMILIES
+        self._side = {s: fam.side_weight(self.anatomy, s) for s in ("R", "L")}
+        self._chin = fam.chin_region(self.anatomy)
+        self._pore_density = self._pore_density_map()
+
+    # --- identities -------------------------------------------------------------------------------------------
+    def identity(self, seed: int, index: int, age: float | None = None) -> Identity:
+        """Identity `index` of the corpus with `seed` (its age drawn in [16, 68] unless given)."""
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), 0x5D7AE]))
+        a = self.anatomy
+        drawn_age = float(rng.uniform(AGE_MIN, AGE_MAX))
+        skin = float(rng.lognormal(0.0, 0.22))  # overall skin laxity / depth of this person
+        layers, gains, persist = [], [], []
+        for family in self.family_names:
+            k = fam.kind(family)
+            furrows = fam.family_furrows(rng, a, family)
+            depth = fam.BASE_DEPTH_MM[k]
+            layer = draw_furrows(self.size, [dataclasses.replace(f, depth_mm=f.depth_mm * depth) for f in furrows])
+            if k == "chin":  # mentalis dimpling: a cobbled texture over the chin
+                layer = layer + self._chin * band_noise(rng, self.size, 1.3) * depth * 0.6
+            if k == "forehead":
+                layer = layer * self._side[family[-1]]
+            layers.append(layer)
+            gains.append(skin * rng.lognormal(0.0, 0.3))
+            persist.append(rng.uniform(0.2, 0.6))
+        static, onsets = self._static_lines(rng)
+        pore = pores(rng, self._pore_density * rng.uniform(0.7, 1.3), rng.uniform(0.03, 0.055))
+        pore += band_noise(rng, self.size, 0.8) * rng.uniform(0.008, 0.016)
+        moles = self._moles(rng)
+        guide = self._guide(rng, pore, moles)
+        return Identity(index, int(seed), drawn_age if age is None else float(age), np.stack(layers),
+                        np.asarray(gains, np.float32), np.asarray(persist, np.float32), static, onsets,
+                        pore.astype(np.float32), moles, guide)
+
+    def _static_lines(self, rng) -> tuple[np.ndarray, np.ndarray]:
+        a = self.anatomy
+        inside = np.argwhere(a.face_mask > 0.9)  # (N, 2) rows, cols
+        angle_field = band_noise(rng, self.size, 28.0) * np.radians(35)
+        groups = []
+        onsets = np.sort(rng.uniform(18.0, 75.0, STATIC_GROUPS)).astype(np.float32)
+        for _ in range(STATIC_GROUPS):
+            furrows = []
+            for _ in range(rng.integers(8, 20)):
+                j, i = inside[rng.integers(len(inside))]
+                c = np.array([(i + 0.5) / self.size, (j + 0.5) / self.size])
+                ang = angle_field[j, i] + rng.normal(0, 0.25)
+                d = np.array([np.cos(ang), np.sin(ang)]) * rng.uniform(0.006, 0.02)
+                n = 6
+                pts = c + np.linspace(-1, 1, n)[:, None] * d
+                depth = np.sin(np.linspace(0, np.pi, n)) ** 0.5 * rng.uniform(0.015, 0.05)
+                furrows.append(Furrow(pts.astype(np.float32), depth.astype(np.float32),
+                                      np.full(n, rng.uniform(0.55, 0.8), np.float32)))
+            groups.append(draw_furrows(self.size, furrows))
+        return np.stack(groups).astype(np.float32), onsets
+
+    def _pore_density_map(self) -> np.ndarray:
+        """Pores are densest on the nose and cheeks, sparser on the forehead and around the mouth."""
+        u, v = self.anatomy.uv_grid()
+        L = self.anatomy.landmarks_uv
+        dens = np.full(u.shape, 0.10, np.float32)
+        for c, r, extra in ((L[30], 0.04, 0.25), (0.5 * (L[31] + L[2]), 0.06, 0.14),
+                            (0.5 * (L[35] + L[14]), 0.06, 0.14)):
+            dens += extra * np.exp(-((u - c[0]) ** 2 + (v - c[1]) ** 2) / (2 * r**2))
+        return dens
+
+    def _moles(self, rng) -> np.ndarray:
+        n = rng.poisson(0.8)
+        inside = np.argwhere(self.anatomy.face_mask > 0.95)
+        if n == 0 or len(inside) == 0:
+            return np.zeros((self.size, self.size), np.float32)
+        pick = inside[rng.integers(len(inside), size=n)]
+        centres = (pick[:, ::-1] + 0.5) / self.size
+        return bumps(self.size, centres, rng.uniform(0.9, 2.2, n), rng.uniform(0.08, 0.25, n))
+
+    def _guide(self, rng, pore, moles) -> np.ndarray:
+        """A pigment-like texture (freckles, moles, pores, blotches) standing in for FaceScape's texture maps."""
+        blotch = band_noise(rng, self.size, 6.0) * 0.08 + band_noise(rng, self.size, 2.0) * 0.05
+        freckles = np.clip(band_noise(rng, self.size, 0.9) - 1.6, 0, None) * rng.uniform(0.05, 0.25)
+        g = 0.6 + blotch - freckles - 0.8 * np.clip(moles, 0, None) + 1.5 * pore
+        return np.clip(g, 0.0, 1.0).astype(np.float32)
+
+    # --- rendering --------------------------------------------------------------------------------------------
+    def family_depths(self, ident: Identity, code: np.ndarray, age: float) -> np.ndarray:
+        """(F,) A_f: the depth multiplier of each family for an expression code and an age."""
+        af = age_factor(age)
+        act = activation_curve(self.drivers @ code)
+        return (GLOBAL_GAIN * ident.gain * (act * (0.5 + 0.8 * af) + ident.persist * af**1.5)).astype(np.float32)
+
+    def render(self, ident: Identity, code, age: float | None = None, high_pass: bool = True) -> np.ndarray:
+        """(H, W) float32 mm: the identity's detail at an expression code (E,) and age (default: its own)."""
+        code = np.asarray(code, np.float32)
+        if code.shape != (len(self.names),):
+            raise ShapeError(f"expression code must have {len(self.names)} entries, got shape {code.shape}")
+        if not np.isfinite(code).all():
+            raise ShapeError("expression code contains NaN or infinity")
+        age = ident.age if age is None else float(age)
+        if not np.isfinite(age) or not 0.0 <= age <= 120.0:
+            raise ShapeError(f"age must be a number of years in [0, 120], got {age}")
+        af = age_factor(age)
+        depths = self.family_depths(ident, code, age)
+        m = np.tensordot(depths, ident.layers, axes=1)
+        ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.6 + 0.8 * af)
+        m += np.tensordot(ramps.astype(np.float32), ident.static, axes=1)
+        m += ident.pores * (1.0 + 0.4 * af) + ident.moles
+        if high_pass:
+            m = highpass(m, self.anatomy.face_mask)
+        return (m * self.anatomy.face_mask).astype(np.float32)
+
+    def misalign(self, ident: Identity, key: int, amplitude_px: float, *images: np.ndarray) -> list[np.ndarray]:
+        """The images warped by the same smooth field (a per-expression UV misregistration, `key` seeds it)."""
+        import cv2
+
+        rng = np.random.default_rng(np.random.SeedSequence([ident.seed, ident.index, int(key), 0xA11C]))
+        flow = smooth_warp(rng, self.size, amplitude_px)
+        yy, xx = np.mgrid[0 : self.size, 0 : self.size].astype(np.float32)
+        mx, my = xx + flow[..., 0], yy + flow[..., 1]
+        return [cv2.remap(np.ascontiguousarray(im, np.float32), mx, my, cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REFLECT) for im in images]
+
+    def region_masks(self) -> dict[str, np.ndarray]:
+        """(H, W) bool per family: where its furrows can lie (the union over many identities, dilated)."""
+        return _region_masks(self)
+
+
+@functools.lru_cache(maxsize=4)
+def _region_masks_cached(key):  # pragma: no cover - placeholder for lru on unhashable generator
+    return None
+
+
+def _region_masks(gen: DetailGenerator, samples: int = 24) -> dict[str, np.ndarray]:
+    acc = {f: np.zeros((gen.size, gen.size), np.float32) for f in gen.family_names}
+    for i in range(samples):
+        rng = np.random.default_rng(np.random.SeedSequence([12345, i]))
+        for f in gen.family_names:
+            layer = draw_furrows(gen.size, fam.family_furrows(rng, gen.anatomy, f))
+            if fam.kind(f) == "chin":
+                layer = layer - gen._chin
+            if fam.kind(f) == "forehead":
+                layer = layer * gen._side[f[-1]]
+            acc[f] += np.abs(layer)
+    return {f: ndimage.binary_dilation(a > 0.02 * a.max(), iterations=2) for f, a in acc.items()}
