@@ -21,15 +21,14 @@ BROW_R, BROW_L = slice(17, 22), slice(22, 27)
 NOSE_BRIDGE, NOSE_BASE = slice(27, 31), slice(31, 36)
 EYE_R, EYE_L = slice(36, 42), slice(42, 48)
 LIPS_OUTER, LIPS_INNER = slice(48, 60), slice(60, 68)
-NARROW_FACE_LAST_VERTEX = 6705  # ICT: vertices 0-6705 are the narrow face area (forehead to chin, ear to ear)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class UVAnatomy:
     size: int
     landmarks_uv: np.ndarray  # (68, 2) UV of the Multi-PIE landmarks
-    face_mask: np.ndarray  # (H, W) float32 in [0, 1]: the narrow face area, soft edge (where details live)
-    skin_mask: np.ndarray  # (H, W) bool: every face polygon of the unit tile (the map may be non-zero here)
+    face_mask: np.ndarray  # (H, W) float32 in [0, 1]: the face's polygons in the unit tile, soft edge
+    skin_mask: np.ndarray  # (H, W) bool: texels covered by the face's polygons (the map may be non-zero here)
     mm_per_texel: np.ndarray  # (H, W) float32: skin length per texel on the neutral face (smoothed, filled)
     hairline_v: float  # v of the forehead's top (the face area's highest point near the midline)
 
@@ -68,11 +67,10 @@ def uv_anatomy(model: FaceModel, size: int = 256) -> UVAnatomy:
     skin_set = np.zeros(model.num_vertices, bool)
     skin_set[model.skin_vertices] = True
     face_polys = [p for p in in_tile if skin_set[polys[p]].all()]
-    narrow = [p for p in face_polys if polys[p].max() <= NARROW_FACE_LAST_VERTEX]
-    skin_mask = rasterize_polygons([poly_uv[p] for p in face_polys], size) > 0.5
-    narrow_cov = rasterize_polygons([poly_uv[p] for p in narrow], size)
+    coverage = rasterize_polygons([poly_uv[p] for p in face_polys], size)
+    skin_mask = coverage > 0.5
     # A soft edge (about 3 texels) so generated detail fades out instead of stopping at a polygon border.
-    inside = ndimage.binary_erosion(narrow_cov > 0.5, iterations=1)
+    inside = ndimage.binary_erosion(skin_mask, iterations=1)
     dist = ndimage.distance_transform_edt(inside)
     face_mask = np.clip(dist / 3.0, 0.0, 1.0).astype(np.float32)
 
@@ -97,8 +95,8 @@ def uv_anatomy(model: FaceModel, size: int = 256) -> UVAnatomy:
     fill = np.nanmedian(mm_per_texel)
     mm_per_texel = np.nan_to_num(mm_per_texel, nan=fill).astype(np.float32)
 
-    # The forehead's top: the highest-v UV of face-area vertices within the brows' u range.
-    face_idx = np.arange(0, NARROW_FACE_LAST_VERTEX + 1)
+    # The forehead's top (the hairline): the highest-v UV of face vertices within the brows' u range.
+    face_idx = np.unique(np.concatenate([polys[p] for p in face_polys]))
     fu, fv = uv_vert[face_idx, 0], uv_vert[face_idx, 1]
     brow_u = landmarks_uv[17:27, 0]
     near_mid = (fu > brow_u.min()) & (fu < brow_u.max()) & np.isfinite(fv)

@@ -15,6 +15,8 @@ import numpy as np
 from .anatomy import UVAnatomy
 from .wrinkles import Furrow, bezier, taper
 
+__all__ = ["bezier", "taper"]  # re-exported for the generator's anatomy strokes
+
 SIDES = {"R": -1.0, "L": 1.0}  # direction of "lateral" in u
 _LM = {  # Multi-PIE landmark indices per side
     "R": {"brow_outer": 17, "brow_inner": 21, "eye_outer": 36, "eye_inner": 39, "lower_lid": (40, 41),
@@ -30,10 +32,10 @@ def _drivers() -> dict[str, dict[str, float]]:
         o = "L" if s == "R" else "R"
         d[f"forehead_{s}"] = {f"browInnerUp_{s}": 0.9, f"browOuterUp_{s}": 0.7}
         d[f"crows_feet_{s}"] = {f"eyeSquint_{s}": 0.7, f"cheekSquint_{s}": 0.6, f"mouthSmile_{s}": 0.45,
-                                f"eyeBlink_{s}": 0.3}
+                                f"eyeBlink_{s}": 0.3, f"browDown_{s}": 0.25}
         d[f"under_eye_{s}"] = {f"cheekSquint_{s}": 0.7, f"eyeSquint_{s}": 0.5, f"mouthSmile_{s}": 0.3,
                                f"eyeBlink_{s}": 0.35}
-        d[f"bunny_{s}"] = {f"noseSneer_{s}": 1.0, f"browDown_{s}": 0.15}
+        d[f"bunny_{s}"] = {f"noseSneer_{s}": 1.0, f"browDown_{s}": 0.35}
         d[f"nasolabial_{s}"] = {f"mouthSmile_{s}": 0.9, f"cheekSquint_{s}": 0.3, f"mouthUpperUp_{s}": 0.5,
                                 f"noseSneer_{s}": 0.3, "mouthRight" if s == "R" else "mouthLeft": 0.45,
                                 f"mouthStretch_{s}": 0.2, "jawRight" if s == "L" else "jawLeft": 0.3,
@@ -55,8 +57,8 @@ FAMILY_DRIVERS: dict[str, dict[str, float]] = _drivers()
 FAMILIES: tuple[str, ...] = tuple(FAMILY_DRIVERS)
 
 # Depth (mm) at full activation for a 42-year-old of average skin, and the furrow width (Gaussian sigma, texels).
-BASE_DEPTH_MM = {"forehead": 0.16, "glabella": 0.18, "crows_feet": 0.13, "under_eye": 0.07, "bunny": 0.10,
-                 "nasolabial": 0.26, "marionette": 0.14, "perioral": 0.09, "chin": 0.07}
+BASE_DEPTH_MM = {"forehead": 0.30, "glabella": 0.45, "crows_feet": 0.15, "under_eye": 0.08, "bunny": 0.16,
+                 "nasolabial": 0.28, "marionette": 0.15, "perioral": 0.11, "chin": 0.08}
 WIDTH_PX = {"forehead": (0.9, 1.5), "glabella": (0.8, 1.2), "crows_feet": (0.6, 0.95), "under_eye": (0.6, 0.9),
             "bunny": (0.6, 0.9), "nasolabial": (1.8, 2.8), "marionette": (1.1, 1.6), "perioral": (0.55, 0.8),
             "chin": (0.8, 1.1)}
@@ -100,8 +102,8 @@ def family_furrows(rng: np.random.Generator, a: UVAnatomy, family: str) -> list[
     L = a.landmarks_uv
     out: list[Furrow] = []
     if k == "forehead":
-        brow_top = max(L[17:27, 1]) + 0.02
-        top = a.hairline_v - 0.015
+        brow_top = max(L[17:27, 1]) + 0.022
+        top = a.hairline_v - rng.uniform(0.03, 0.06)
         n = rng.integers(3, 7)
         vs = np.sort(rng.uniform(brow_top, top, n))
         arch = rng.uniform(-0.004, 0.009)
@@ -136,6 +138,12 @@ def family_furrows(rng: np.random.Generator, a: UVAnatomy, family: str) -> list[
             pts = bezier((x_top, top), ((x_top + x_bot) / 2 + rng.uniform(-0.004, 0.004), (top + bottom) / 2),
                          (x_bot, bottom), 12)
             out.append(_line(rng, pts, family, rng.uniform(0.7, 1.2), 0.5))
+        for lat_side in (-1.0, 1.0):  # corrugator lines: oblique furrows above the inner brows
+            for _ in range(rng.integers(1, 3)):
+                inner = L[21] if lat_side < 0 else L[22]
+                c = inner + np.array([lat_side * rng.uniform(0.012, 0.03), rng.uniform(0.012, 0.03)])
+                d = np.array([lat_side * 0.8, 0.6]) * rng.uniform(0.012, 0.022)
+                out.append(_line(rng, [c - d, c, c + d], family, rng.uniform(0.4, 0.8)))
         if rng.random() < 0.5:  # a horizontal procerus line at the nose root
             v = L[27, 1] - rng.uniform(0.0, 0.01)
             out.append(_line(rng, bezier((0.47, v), (0.5, v - 0.003), (0.53, v), 10), family, 0.6))

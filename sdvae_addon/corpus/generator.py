@@ -12,7 +12,6 @@ with age. Every random choice comes from numpy's SeedSequence((seed, identity)),
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import numpy as np
 from scipy import ndimage
@@ -26,7 +25,7 @@ from .wrinkles import Furrow, band_noise, bumps, draw_furrows, pores, smooth_war
 
 AGE_MIN, AGE_MAX = 16.0, 68.0
 STATIC_GROUPS = 4
-GLOBAL_GAIN = 1.0  # calibrated so corpus statistics match real FaceScape maps (see `corpus.stats`)
+GLOBAL_GAIN = 1.8  # calibrated so corpus statistics match real FaceScape maps (see `corpus.stats`)
 
 
 def age_factor(age: float) -> float:
@@ -72,6 +71,7 @@ class DetailGenerator:
         self._side = {s: fam.side_weight(self.anatomy, s) for s in ("R", "L")}
         self._chin = fam.chin_region(self.anatomy)
         self._pore_density = self._pore_density_map()
+        self._texture_amp = self._texture_amplitude_map()
 
     # --- identities -------------------------------------------------------------------------------------------
     def identity(self, seed: int, index: int, age: float | None = None) -> Identity:
@@ -88,14 +88,24 @@ class DetailGenerator:
             layer = draw_furrows(self.size, [dataclasses.replace(f, depth_mm=f.depth_mm * depth) for f in furrows])
             if k == "chin":  # mentalis dimpling: a cobbled texture over the chin
                 layer = layer + self._chin * band_noise(rng, self.size, 1.3) * depth * 0.6
+            if k == "glabella":  # the brows bunch together: a bulge between them
+                c = 0.5 * (a.landmarks_uv[21] + a.landmarks_uv[22]) + [0, 0.012]
+                u, v = a.uv_grid()
+                layer = layer + depth * 0.5 * np.exp(-((u - c[0]) ** 2 / 0.03**2 + (v - c[1]) ** 2 / 0.015**2))
             if k == "forehead":
                 layer = layer * self._side[family[-1]]
             layers.append(layer)
             gains.append(skin * rng.lognormal(0.0, 0.3))
             persist.append(rng.uniform(0.2, 0.6))
         static, onsets = self._static_lines(rng)
-        pore = pores(rng, self._pore_density * rng.uniform(0.7, 1.3), rng.uniform(0.03, 0.055))
-        pore += band_noise(rng, self.size, 0.8) * rng.uniform(0.008, 0.016)
+        # Skin texture: pores, fine relief and mid-frequency relief, stronger on the nose, cheeks and brows.
+        rough = float(rng.lognormal(0.0, 0.1))
+        pore = pores(rng, self._pore_density * rng.uniform(0.8, 1.2), rng.uniform(0.09, 0.13))
+        pore -= pores(rng, np.full_like(self._pore_density, 0.035), rng.uniform(0.08, 0.14))  # papules, follicles
+        pore += band_noise(rng, self.size, 0.7) * rng.uniform(0.022, 0.03)
+        pore += band_noise(rng, self.size, 1.8) * rng.uniform(0.014, 0.02)
+        pore = pore * self._texture_amp * rough
+        pore += self._structures(rng)
         moles = self._moles(rng)
         guide = self._guide(rng, pore, moles)
         return Identity(index, int(seed), drawn_age if age is None else float(age), np.stack(layers),
@@ -110,14 +120,14 @@ class DetailGenerator:
         onsets = np.sort(rng.uniform(18.0, 75.0, STATIC_GROUPS)).astype(np.float32)
         for _ in range(STATIC_GROUPS):
             furrows = []
-            for _ in range(rng.integers(8, 20)):
+            for _ in range(rng.integers(25, 45)):
                 j, i = inside[rng.integers(len(inside))]
                 c = np.array([(i + 0.5) / self.size, (j + 0.5) / self.size])
                 ang = angle_field[j, i] + rng.normal(0, 0.25)
-                d = np.array([np.cos(ang), np.sin(ang)]) * rng.uniform(0.006, 0.02)
+                d = np.array([np.cos(ang), np.sin(ang)]) * rng.uniform(0.008, 0.028)
                 n = 6
                 pts = c + np.linspace(-1, 1, n)[:, None] * d
-                depth = np.sin(np.linspace(0, np.pi, n)) ** 0.5 * rng.uniform(0.015, 0.05)
+                depth = np.sin(np.linspace(0, np.pi, n)) ** 0.5 * rng.uniform(0.03, 0.09)
                 furrows.append(Furrow(pts.astype(np.float32), depth.astype(np.float32),
                                       np.full(n, rng.uniform(0.55, 0.8), np.float32)))
             groups.append(draw_furrows(self.size, furrows))
@@ -132,6 +142,39 @@ class DetailGenerator:
                             (0.5 * (L[35] + L[14]), 0.06, 0.14)):
             dens += extra * np.exp(-((u - c[0]) ** 2 + (v - c[1]) ** 2) / (2 * r**2))
         return dens
+
+    def _texture_amplitude_map(self) -> np.ndarray:
+        """Scanned skin is rougher on the nose and cheeks, hairy (rough) on the brows, smoother on the eyelids."""
+        u, v = self.anatomy.uv_grid()
+        L = self.anatomy.landmarks_uv
+        amp = np.ones(u.shape, np.float32)
+
+        def near(points, r):
+            d2 = np.min([(u - p[0]) ** 2 + (v - p[1]) ** 2 for p in points], axis=0)
+            return np.exp(-d2 / (2 * r**2))
+
+        amp += 1.4 * near(L[17:27], 0.010)  # eyebrows
+        amp += 0.35 * near([L[30], L[31], L[35]], 0.03)  # nose
+        amp -= 0.45 * near(L[36:48], 0.012)  # eyelids
+        return amp.astype(np.float32)
+
+    def _structures(self, rng) -> np.ndarray:
+        """Identity-specific anatomy a displacement scan keeps: upper-eyelid creases, the lips' vermilion border,
+        the alar (nostril) creases."""
+        L = self.anatomy.landmarks_uv
+        furrows = []
+        for outer, inner, top in ((36, 39, (37, 38)), (45, 42, (44, 43))):
+            lid = L[list(top)].mean(0) + [0, rng.uniform(0.008, 0.014)]
+            furrows.append(Furrow(fam.bezier(L[inner] + [0, 0.004], lid, L[outer] + [0, 0.004], 12),
+                                  0.16 * fam.taper(12, 0.5) * rng.uniform(0.6, 1.4), np.full(12, 0.9, np.float32)))
+        lip = L[48:55]
+        furrows.append(Furrow(lip + [0, 0.004], 0.12 * fam.taper(7, 0.3) * rng.uniform(0.5, 1.5),
+                              np.full(7, 0.9, np.float32)))
+        for wing, lat in ((31, -1), (35, 1)):
+            c = L[wing]
+            furrows.append(Furrow(fam.bezier(c + [0, 0.02], c + [lat * 0.012, 0.006], c + [lat * 0.004, -0.006], 8),
+                                  0.18 * fam.taper(8, 0.4) * rng.uniform(0.6, 1.4), np.full(8, 1.1, np.float32)))
+        return draw_furrows(self.size, furrows)
 
     def _moles(self, rng) -> np.ndarray:
         n = rng.poisson(0.8)
@@ -190,11 +233,6 @@ class DetailGenerator:
     def region_masks(self) -> dict[str, np.ndarray]:
         """(H, W) bool per family: where its furrows can lie (the union over many identities, dilated)."""
         return _region_masks(self)
-
-
-@functools.lru_cache(maxsize=4)
-def _region_masks_cached(key):  # pragma: no cover - placeholder for lru on unhashable generator
-    return None
 
 
 def _region_masks(gen: DetailGenerator, samples: int = 24) -> dict[str, np.ndarray]:
