@@ -6,6 +6,7 @@ import argparse
 import importlib.metadata
 import json
 import logging
+import os
 import platform
 import sys
 
@@ -81,6 +82,61 @@ def cmd_fetch(args) -> int:
     return 0
 
 
+def _progress_bar(desc: str, unit: str):
+    from tqdm import tqdm
+
+    bar = None
+
+    def update(done, total):
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, initial=done, desc=desc, unit=unit, disable=None)
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    return update
+
+
+def cmd_synth(args) -> int:
+    if args.stats:
+        return _synth_stats(args)
+    if args.out is None or args.identities is None:
+        raise SdvaeError("synth needs --out DIR and --identities N (or --stats DIR to measure a corpus)")
+    from .corpus.synth import SynthConfig, synthesize
+
+    config = SynthConfig(identities=args.identities, seed=args.seed, size=args.size, misalign_px=args.misalign_px,
+                         align=args.align, workers=args.workers, face_model=args.ict_facekit)
+    report = synthesize(args.out, config, progress=_progress_bar("identities", "id"))
+    out = {k: (str(v) if k == "path" else v) for k, v in vars(report).items()}
+    print(json.dumps(out, indent=2) if args.json else
+          f"{report.path}: {report.identities} identities ({report.generated} generated now), {report.maps} maps in "
+          f"{report.seconds:.1f} s = {report.maps_per_s:.0f} maps/s; misalignment "
+          f"{report.epe_before_px or 0:.2f} px -> {report.epe_after_px or 0:.3f} px after alignment")
+    return 0
+
+
+def _synth_stats(args) -> int:
+    import numpy as np
+
+    from .corpus.anatomy import uv_anatomy
+    from .corpus.stats import corpus_stats, format_stats
+    from .corpus.store import Corpus
+    from .facemodel.ict import load_ict
+
+    corpus = Corpus(args.stats)
+    anatomy = uv_anatomy(load_ict(args.ict_facekit), corpus.size)
+    idx = np.arange(len(corpus))
+    if args.max_maps and len(idx) > args.max_maps:  # whole identities, evenly spread
+        ids = np.unique(corpus.identity)
+        keep = ids[:: max(1, int(np.ceil(len(idx) / args.max_maps)))]
+        idx = idx[np.isin(corpus.identity, keep)]
+    stats = corpus_stats((corpus.map(int(i)) for i in idx), anatomy.core_mask, corpus.identity[idx],
+                         corpus.expression[idx], tuple(corpus.expression_names))
+    print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
+    return 0
+
+
 def cmd_bench(args) -> int:
     import importlib
 
@@ -113,6 +169,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from-file", metavar="ARCHIVE", help="use a local archive instead of downloading")
     p.add_argument("--force", action="store_true", help="reinstall even if a verified copy is installed")
     p.set_defaults(func=cmd_fetch)
+
+    p = sub.add_parser("synth", help="generate a synthetic detail corpus (or --stats DIR: measure one)",
+                       description="Generate N synthetic identities x the 20 FaceScape expressions as 256x256 detail "
+                                   "maps in mm in ICT-FaceKit's UV layout, with per-map identity, age, expression "
+                                   "code and seed; misregistered and re-aligned with DIS optical flow as the paper "
+                                   "preprocesses real scans; sharded float16 with a manifest and a 90/10 split by "
+                                   "identity. Deterministic for a seed; rerun the same command to resume. "
+                                   "--stats DIR prints the statistics measured on real FaceScape maps, side by side.")
+    p.add_argument("--out", metavar="DIR", help="corpus folder to write (or resume)")
+    p.add_argument("--identities", type=int, metavar="N", help="number of identities (the paper: 605)")
+    p.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
+    p.add_argument("--size", type=int, default=256, help="map size in texels (default 256)")
+    p.add_argument("--misalign-px", type=float, default=1.5, help="UV misregistration to apply and correct, texels")
+    p.add_argument("--align", action=argparse.BooleanOptionalAction, default=True,
+                   help="align expressions to neutral with DIS optical flow (default on)")
+    p.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)), help="worker processes")
+    p.add_argument("--stats", metavar="DIR", help="print statistics of the corpus in DIR instead of generating")
+    p.add_argument("--max-maps", type=int, default=0, help="with --stats: use at most this many maps (0: all)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive (default: the search order)")
+    p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("bench", help="measure and print figures (medians)",
                        description="facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "

@@ -21,6 +21,7 @@ BROW_R, BROW_L = slice(17, 22), slice(22, 27)
 NOSE_BRIDGE, NOSE_BASE = slice(27, 31), slice(31, 36)
 EYE_R, EYE_L = slice(36, 42), slice(42, 48)
 LIPS_OUTER, LIPS_INNER = slice(48, 60), slice(60, 68)
+NARROW_FACE_LAST_VERTEX = 6705  # ICT: vertices 0-6705 are the narrow face area (brows to chin, cheek to cheek)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -28,6 +29,7 @@ class UVAnatomy:
     size: int
     landmarks_uv: np.ndarray  # (68, 2) UV of the Multi-PIE landmarks
     face_mask: np.ndarray  # (H, W) float32 in [0, 1]: the face's polygons in the unit tile, soft edge
+    core_mask: np.ndarray  # (H, W) float32: the narrow face area (brows to chin, cheek to cheek), for statistics
     skin_mask: np.ndarray  # (H, W) bool: texels covered by the face's polygons (the map may be non-zero here)
     mm_per_texel: np.ndarray  # (H, W) float32: skin length per texel on the neutral face (smoothed, filled)
     hairline_v: float  # v of the forehead's top (the face area's highest point near the midline)
@@ -73,6 +75,9 @@ def uv_anatomy(model: FaceModel, size: int = 256) -> UVAnatomy:
     inside = ndimage.binary_erosion(skin_mask, iterations=1)
     dist = ndimage.distance_transform_edt(inside)
     face_mask = np.clip(dist / 3.0, 0.0, 1.0).astype(np.float32)
+    narrow = [p for p in face_polys if polys[p].max() <= NARROW_FACE_LAST_VERTEX]
+    narrow_in = ndimage.binary_erosion(rasterize_polygons([poly_uv[p] for p in narrow], size) > 0.5, iterations=1)
+    core_mask = np.clip(ndimage.distance_transform_edt(narrow_in) / 3.0, 0.0, 1.0).astype(np.float32)
 
     # Skin scale: mesh edge length (cm) over UV edge length (texels), splatted per polygon centre and smoothed.
     scale = np.zeros((size, size), np.float64)
@@ -101,4 +106,4 @@ def uv_anatomy(model: FaceModel, size: int = 256) -> UVAnatomy:
     brow_u = landmarks_uv[17:27, 0]
     near_mid = (fu > brow_u.min()) & (fu < brow_u.max()) & np.isfinite(fv)
     hairline_v = float(np.nanmax(fv[near_mid]))
-    return UVAnatomy(size, landmarks_uv, face_mask, skin_mask, mm_per_texel, hairline_v)
+    return UVAnatomy(size, landmarks_uv, face_mask, core_mask, skin_mask, mm_per_texel, hairline_v)

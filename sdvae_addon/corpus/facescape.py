@@ -245,9 +245,7 @@ def scan_facescape(root: str | os.PathLike) -> list[FaceScapeMap]:
 # --- reading one map -----------------------------------------------------------------------------------------------
 
 
-def load_facescape_map(
-    path: str | os.PathLike, size: int = 256, crop: Sequence[float] = FULL_MAP
-) -> np.ndarray:
+def load_facescape_map(path: str | os.PathLike, size: int = 256, crop: Sequence[float] = FULL_MAP) -> np.ndarray:
     """A FaceScape dpmap PNG as a (size, size) float32 map in mm, row 0 = v = 0, cropped and area-averaged.
 
     Args:

@@ -48,6 +48,8 @@ def _drivers() -> dict[str, dict[str, float]]:
     d["perioral"] = {"mouthPucker": 1.0, "mouthFunnel": 0.8, "mouthPress_L": 0.15, "mouthPress_R": 0.15,
                      "mouthRollUpper": 0.35, "mouthRollLower": 0.35, "mouthLeft": 0.2, "mouthRight": 0.2,
                      "jawForward": 0.25}
+    d["neck"] = {"jawOpen": 0.5, "mouthStretch_L": 0.4, "mouthStretch_R": 0.4, "mouthFrown_L": 0.25,
+                 "mouthFrown_R": 0.25, "mouthShrugLower": 0.15}  # platysma bands and submental folds
     d["chin"] = {"mouthShrugLower": 1.0, "mouthPress_L": 0.15, "mouthPress_R": 0.15, "mouthFrown_L": 0.12,
                  "mouthFrown_R": 0.12, "mouthPucker": 0.3, "jawForward": 0.2}
     return {k: {n: w for n, w in v.items() if w != 0.0} for k, v in d.items()}
@@ -58,10 +60,10 @@ FAMILIES: tuple[str, ...] = tuple(FAMILY_DRIVERS)
 
 # Depth (mm) at full activation for a 42-year-old of average skin, and the furrow width (Gaussian sigma, texels).
 BASE_DEPTH_MM = {"forehead": 0.30, "glabella": 0.45, "crows_feet": 0.15, "under_eye": 0.08, "bunny": 0.16,
-                 "nasolabial": 0.28, "marionette": 0.15, "perioral": 0.11, "chin": 0.08}
+                 "nasolabial": 0.28, "marionette": 0.15, "perioral": 0.11, "chin": 0.08, "neck": 0.16}
 WIDTH_PX = {"forehead": (0.9, 1.5), "glabella": (0.8, 1.2), "crows_feet": (0.6, 0.95), "under_eye": (0.6, 0.9),
             "bunny": (0.6, 0.9), "nasolabial": (1.8, 2.8), "marionette": (1.1, 1.6), "perioral": (0.55, 0.8),
-            "chin": (0.8, 1.1)}
+            "chin": (0.8, 1.1), "neck": (1.0, 1.6)}
 
 
 def kind(family: str) -> str:
@@ -209,6 +211,15 @@ def family_furrows(rng: np.random.Generator, a: UVAnatomy, family: str) -> list[
                 p0 = np.array([u, v])
                 p1 = p0 + np.array([tilt * length / 0.02 * 0.01, sign * length])
                 out.append(_line(rng, [p0, (p0 + p1) / 2, p1], family, rng.uniform(0.6, 1.2), 0.5))
+    elif k == "neck":  # horizontal folds under the chin, following the jaw line
+        jaw = L[4:13]
+        for _ in range(rng.integers(2, 5)):
+            dv = rng.uniform(0.05, 0.16)
+            w = rng.uniform(0.6, 0.9)
+            pts = np.stack([0.5 + (jaw[:, 0] - 0.5) * w, jaw[:, 1] - dv + (1 - w) * 0.03], 1)
+            pts = pts[(pts[:, 1] > 0.02)]
+            if len(pts) >= 3:
+                out.append(_line(rng, pts, family, rng.uniform(0.6, 1.2), 0.5, wiggle=0.004))
     elif k == "chin":
         v = L[57, 1] - rng.uniform(0.015, 0.028)  # the mentolabial sulcus
         w = rng.uniform(0.025, 0.045)

@@ -21,11 +21,12 @@ from ..facemodel.base import FaceModel
 from . import families as fam
 from .anatomy import UVAnatomy, uv_anatomy
 from .preprocess import highpass
-from .wrinkles import Furrow, band_noise, bumps, draw_furrows, pores, smooth_warp
+from .wrinkles import Furrow, band_noise, bumps, draw_furrows, oriented_noise, pores, smooth_warp
 
 AGE_MIN, AGE_MAX = 16.0, 68.0
 STATIC_GROUPS = 4
-GLOBAL_GAIN = 1.8  # calibrated so corpus statistics match real FaceScape maps (see `corpus.stats`)
+GLOBAL_GAIN = 2.6  # dynamic wrinkles' share; with OUTPUT_SCALE calibrated against real FaceScape statistics
+OUTPUT_SCALE = 1.25  # (`synth --stats`, README: "Corpus statistics")
 
 
 def age_factor(age: float) -> float:
@@ -72,6 +73,8 @@ class DetailGenerator:
         self._chin = fam.chin_region(self.anatomy)
         self._pore_density = self._pore_density_map()
         self._texture_amp = self._texture_amplitude_map()
+        self._brow_hair = self._brows()
+        self._langer = self._langer_angles()
 
     # --- identities -------------------------------------------------------------------------------------------
     def identity(self, seed: int, index: int, age: float | None = None) -> Identity:
@@ -100,10 +103,11 @@ class DetailGenerator:
         static, onsets = self._static_lines(rng)
         # Skin texture: pores, fine relief and mid-frequency relief, stronger on the nose, cheeks and brows.
         rough = float(rng.lognormal(0.0, 0.1))
-        pore = pores(rng, self._pore_density * rng.uniform(0.8, 1.2), rng.uniform(0.09, 0.13))
-        pore -= pores(rng, np.full_like(self._pore_density, 0.035), rng.uniform(0.08, 0.14))  # papules, follicles
-        pore += band_noise(rng, self.size, 0.7) * rng.uniform(0.022, 0.03)
-        pore += band_noise(rng, self.size, 1.8) * rng.uniform(0.014, 0.02)
+        pore = pores(rng, self._pore_density * rng.uniform(0.6, 0.9), rng.uniform(0.09, 0.12))
+        pore -= pores(rng, np.full_like(self._pore_density, 0.04), rng.uniform(0.09, 0.13))  # papules, follicles
+        pore += band_noise(rng, self.size, 0.7) * rng.uniform(0.02, 0.026)
+        pore += band_noise(rng, self.size, 1.8) * rng.uniform(0.016, 0.022)
+        pore += self._brow_hair * band_noise(rng, self.size, 0.6) * rng.uniform(0.05, 0.09)
         pore = pore * self._texture_amp * rough
         pore += self._structures(rng)
         moles = self._moles(rng)
@@ -113,6 +117,8 @@ class DetailGenerator:
                         pore.astype(np.float32), moles, guide)
 
     def _static_lines(self, rng) -> tuple[np.ndarray, np.ndarray]:
+        """Static wrinkles in onset-age groups: group 0 is skin's microrelief (present from youth, deepening with
+        age); later groups add the identity's fine lines along its Langer lines, one group after another."""
         a = self.anatomy
         inside = np.argwhere(a.face_mask > 0.9)  # (N, 2) rows, cols
         angle_field = band_noise(rng, self.size, 28.0) * np.radians(35)
@@ -130,7 +136,9 @@ class DetailGenerator:
                 depth = np.sin(np.linspace(0, np.pi, n)) ** 0.5 * rng.uniform(0.03, 0.09)
                 furrows.append(Furrow(pts.astype(np.float32), depth.astype(np.float32),
                                       np.full(n, rng.uniform(0.55, 0.8), np.float32)))
-            groups.append(draw_furrows(self.size, furrows))
+            relief = oriented_noise(rng, self._langer + rng.normal(0, 0.15), rng.uniform(1.6, 2.6), 0.6)
+            groups.append(draw_furrows(self.size, furrows) + relief * rng.uniform(0.03, 0.04))
+        onsets[0] = min(onsets[0], 16.0)
         return np.stack(groups).astype(np.float32), onsets
 
     def _pore_density_map(self) -> np.ndarray:
@@ -153,10 +161,45 @@ class DetailGenerator:
             d2 = np.min([(u - p[0]) ** 2 + (v - p[1]) ** 2 for p in points], axis=0)
             return np.exp(-d2 / (2 * r**2))
 
-        amp += 1.4 * near(L[17:27], 0.010)  # eyebrows
         amp += 0.35 * near([L[30], L[31], L[35]], 0.03)  # nose
         amp -= 0.45 * near(L[36:48], 0.012)  # eyelids
         return amp.astype(np.float32)
+
+    def _langer_angles(self) -> np.ndarray:
+        """(H, W) direction (radians, map frame) of skin's fine lines: horizontal on the forehead and neck, radial
+        around the eyes and the mouth, along the nasolabial fold on the cheeks (averaged as doubled angles)."""
+        u, v = self.anatomy.uv_grid()
+        L = self.anatomy.landmarks_uv
+        c2, s2 = np.full(u.shape, 0.3, np.float32), np.zeros(u.shape, np.float32)  # weak horizontal default
+
+        def add(weight, angle):
+            nonlocal c2, s2
+            c2 = c2 + weight * np.cos(2 * angle)
+            s2 = s2 + weight * np.sin(2 * angle)
+
+        for centre, r in ((L[36:42].mean(0), 0.06), (L[42:48].mean(0), 0.06), (L[48:60].mean(0), 0.09)):
+            d2 = (u - centre[0]) ** 2 + (v - centre[1]) ** 2
+            add(np.exp(-d2 / (2 * r**2)), np.arctan2(v - centre[1], u - centre[0]))
+        for wing, corner in ((31, 48), (35, 54)):
+            mid = 0.5 * (L[wing] + L[corner])
+            d2 = (u - mid[0]) ** 2 + (v - mid[1]) ** 2
+            ang = np.arctan2(L[corner, 1] - L[wing, 1], L[corner, 0] - L[wing, 0])
+            add(1.2 * np.exp(-d2 / (2 * 0.05**2)), np.full(u.shape, ang))
+        add(1.5 * np.clip((v - L[17:27, 1].max()) / 0.03, 0, 1), np.zeros(u.shape))  # forehead
+        add(1.5 * np.clip((L[8, 1] - v) / 0.05, 0, 1), np.zeros(u.shape))  # neck
+        return (0.5 * np.arctan2(s2, c2)).astype(np.float32)
+
+    def _brows(self) -> np.ndarray:
+        """(H, W) where eyebrow hair roughens a scan: a band along each brow, thinning towards its tail."""
+        u, v = self.anatomy.uv_grid()
+        L = self.anatomy.landmarks_uv
+        out = np.zeros(u.shape, np.float32)
+        for brow in (L[17:22], L[22:27]):
+            pts = np.concatenate([fam.bezier(brow[i], 0.5 * (brow[i] + brow[i + 1]), brow[i + 1], 6)
+                                  for i in range(4)]) + [0, -0.006]
+            d2 = np.min([(u - p[0]) ** 2 + (v - p[1]) ** 2 for p in pts], axis=0)
+            out = np.maximum(out, np.exp(-d2 / (2 * 0.009**2)))
+        return out
 
     def _structures(self, rng) -> np.ndarray:
         """Identity-specific anatomy a displacement scan keeps: upper-eyelid creases, the lips' vermilion border,
@@ -212,23 +255,23 @@ class DetailGenerator:
         af = age_factor(age)
         depths = self.family_depths(ident, code, age)
         m = np.tensordot(depths, ident.layers, axes=1)
-        ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.6 + 0.8 * af)
+        ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * af)
         m += np.tensordot(ramps.astype(np.float32), ident.static, axes=1)
-        m += ident.pores * (1.0 + 0.4 * af) + ident.moles
+        m += ident.pores * (1.0 + 0.3 * af) + ident.moles
+        m *= OUTPUT_SCALE
         if high_pass:
             m = highpass(m, self.anatomy.face_mask)
         return (m * self.anatomy.face_mask).astype(np.float32)
 
-    def misalign(self, ident: Identity, key: int, amplitude_px: float, *images: np.ndarray) -> list[np.ndarray]:
-        """The images warped by the same smooth field (a per-expression UV misregistration, `key` seeds it)."""
-        import cv2
+    def misalign(self, ident: Identity, key: int, amplitude_px: float,
+                 *images: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """The images warped by one smooth field (a per-expression UV misregistration, `key` seeds it): image(x)
+        becomes image(x + flow(x)). Returns the warped images and the flow (H, W, 2) in texels."""
+        from .preprocess import warp
 
         rng = np.random.default_rng(np.random.SeedSequence([ident.seed, ident.index, int(key), 0xA11C]))
         flow = smooth_warp(rng, self.size, amplitude_px)
-        yy, xx = np.mgrid[0 : self.size, 0 : self.size].astype(np.float32)
-        mx, my = xx + flow[..., 0], yy + flow[..., 1]
-        return [cv2.remap(np.ascontiguousarray(im, np.float32), mx, my, cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REFLECT) for im in images]
+        return [warp(im, flow) for im in images], flow
 
     def region_masks(self) -> dict[str, np.ndarray]:
         """(H, W) bool per family: where its furrows can lie (the union over many identities, dilated)."""

@@ -6,6 +6,7 @@ has one, as FaceScape does, else the displacement map itself). Maps are (H, W) f
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -59,14 +60,25 @@ def dis_flow(reference_u8: np.ndarray, moving_u8: np.ndarray, preset: str = "med
     return dis.calc(reference_u8, moving_u8, None)
 
 
-def warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    """image sampled at x + flow(x) (bilinear, reflected borders)."""
+@functools.lru_cache(maxsize=4)
+def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    return xx, yy
+
+
+def warp(image: np.ndarray, flow: np.ndarray, cubic: bool = True) -> np.ndarray:
+    """image sampled at x + flow(x), reflected borders. Bicubic keeps fine detail better than bilinear; smooth
+    fields (flows) can use bilinear."""
     import cv2
 
-    h, w = image.shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    xx, yy = _grid(*image.shape)
     return cv2.remap(np.ascontiguousarray(image, np.float32), xx + flow[..., 0], yy + flow[..., 1],
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+                     cv2.INTER_CUBIC if cubic else cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def warp_flow(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """A (H, W, 2) field sampled at x + flow(x) (bilinear)."""
+    return np.stack([warp(field[..., 0], flow, cubic=False), warp(field[..., 1], flow, cubic=False)], -1)
 
 
 def align_to_reference(maps: list[np.ndarray], guides: list[np.ndarray], reference_guide: np.ndarray,

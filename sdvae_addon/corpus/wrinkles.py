@@ -101,3 +101,30 @@ def smooth_warp(rng: np.random.Generator, size: int, amplitude_px: float, waves:
             flow[..., k] += np.cos(2 * np.pi * (fx * xx + fy * yy) + ph).astype(np.float32)
         flow[..., k] += rng.uniform(-1, 1)  # and a global shift
     return flow * (amplitude_px / max(float(np.sqrt((flow**2).sum(-1)).mean()), 1e-6))
+
+
+def oriented_noise(rng: np.random.Generator, theta: np.ndarray, length_px: float, width_px: float,
+                   orientations: int = 8) -> np.ndarray:
+    """(H, W) unit-variance noise made of short line segments running along the local angle `theta` (radians,
+    in the map's (column, row) frame): the fine lines of skin's microrelief, following the face's Langer lines."""
+    import cv2
+
+    size = theta.shape[0]
+    noise = rng.standard_normal(theta.shape).astype(np.float32)
+    r = int(np.ceil(3 * length_px))
+    yy, xx = np.mgrid[-r : r + 1, -r : r + 1].astype(np.float32)
+    out = np.zeros(theta.shape, np.float32)
+    total = np.zeros(theta.shape, np.float32)
+    for k in range(orientations):
+        a = np.pi * k / orientations
+        along = xx * np.cos(a) + yy * np.sin(a)
+        across = -xx * np.sin(a) + yy * np.cos(a)
+        kern = np.exp(-0.5 * (along / length_px) ** 2 - 0.5 * (across / width_px) ** 2)
+        kern -= kern.mean()  # no DC: lines, not blotches
+        resp = cv2.filter2D(noise, -1, kern / np.sqrt((kern**2).sum()), borderType=cv2.BORDER_REFLECT)
+        w = np.clip(np.cos(2 * (theta - a)), 0, None) ** 4
+        out += w * resp
+        total += w
+    out /= np.maximum(total, 1e-6)
+    del size
+    return out / max(float(out.std()), 1e-12)

@@ -1,0 +1,166 @@
+"""`synth`: generate a corpus of N identities × the 20 FaceScape expressions, preprocessed and sharded.
+
+Per identity: draw it (its age in [16, 68]), render the 20 expressions, misregister the 19 non-neutral ones by a
+small smooth UV warp (as real captures are), align them back onto the neutral map with DIS optical flow on the
+identity's texture-like guide (the paper's preprocessing), and store. Identities run in worker processes; finished
+shards survive a kill and a rerun with the same arguments resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .. import version
+from ..errors import ShapeError
+from .expressions import EXPRESSION_NAMES, expression_table
+
+_WORKER: dict = {}
+EPE_EVERY = 6  # measure the alignment's flow error on every 6th expression
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthConfig:
+    identities: int
+    seed: int = 0
+    size: int = 256
+    misalign_px: float = 1.5  # mean magnitude of each expression's UV misregistration; 0 = none
+    align: bool = True  # run the DIS alignment (the paper's preprocessing) on the misregistered maps
+    maps_per_shard: int = 500
+    workers: int = 2
+    face_model: str | None = None  # ICT-FaceKit path (None: the default search order)
+
+    def meta(self) -> dict:
+        return {"generator": "sdvae synthetic v1", "sdvae": version(), "seed": self.seed,
+                "misalign_px": self.misalign_px, "align": self.align, "identities": self.identities}
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthReport:
+    path: Path
+    identities: int
+    generated: int  # identities generated in this run (the rest were resumed)
+    maps: int
+    seconds: float
+    maps_per_s: float
+    epe_before_px: float | None  # mean misregistration (texels) of the generated maps, before alignment
+    epe_after_px: float | None  # mean flow error after alignment
+
+
+def _init_worker(face_model: str | None, size: int) -> None:
+    from ..facemodel.ict import load_ict
+    from .generator import DetailGenerator
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import cv2
+
+    cv2.setNumThreads(1)
+    model = load_ict(face_model)
+    _WORKER["gen"] = DetailGenerator(model, size)
+    _WORKER["table"] = expression_table(model.expression_names)
+
+
+def inverse_flow(flow: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """g with g(x) + flow(x + g(x)) = 0: undoes the warp x -> x + flow(x) (fixed-point iteration)."""
+    from .preprocess import warp_flow
+
+    g = -flow.copy()
+    for _ in range(iterations):
+        g = -warp_flow(flow, g)
+    return g
+
+
+def make_identity(index: int, seed: int, misalign_px: float, align: bool) -> dict:
+    """One identity's 20 maps and metadata (runs in a worker; also usable directly after `_init_worker`)."""
+    from .preprocess import align_to_reference, warp, warp_flow
+
+    gen, table = _WORKER["gen"], _WORKER["table"]
+    ident = gen.identity(seed, index)
+    maps = np.stack([gen.render(ident, code) for code in table])
+    epe_before = epe_after = None
+    if misalign_px > 0:
+        warped, guides, flows = [], [], []
+        for e in range(1, len(table)):
+            (m, gd), flow = gen.misalign(ident, e, misalign_px, maps[e], ident.guide)
+            warped.append(m)
+            guides.append(gd)
+            flows.append(flow)
+        if align:
+            result = align_to_reference(warped, guides, ident.guide, gen.anatomy.face_mask)
+            # The remaining misregistration, measured on a few expressions (inverting a flow costs ~20 remaps).
+            mask = gen.anatomy.core_mask > 0.5
+            sample = range(0, len(flows), EPE_EVERY)
+            truth = {k: inverse_flow(flows[k]) for k in sample}
+            epe_before = float(np.mean([np.linalg.norm(truth[k], axis=-1)[mask].mean() for k in sample]))
+            epe_after = float(np.mean([np.linalg.norm(result.flows[k] - truth[k], axis=-1)[mask].mean()
+                                       for k in sample]))
+            # A real capture is sharp where it is misregistered, and alignment resamples it once. Our misregistered
+            # map is itself a resampling, so take the aligned map from the clean one through the composite warp
+            # (misregistration then alignment): one resampling, as in the real pipeline, with its residual error.
+            for k, (f, a) in enumerate(zip(flows, result.flows, strict=True)):
+                composite = a + warp_flow(f, a)
+                warped[k] = warp(maps[k + 1], composite)
+        maps[1:] = np.stack(warped) * gen.anatomy.face_mask
+    n = len(table)
+    return {"identity": index, "maps": maps.astype(np.float32), "ages": np.full(n, ident.age, np.float32),
+            "expressions": np.arange(n), "codes": table, "seeds": np.full(n, seed), "epe": (epe_before, epe_after)}
+
+
+def synthesize(out: str | os.PathLike, config: SynthConfig,
+               progress: Callable[[int, int], None] | None = None) -> SynthReport:
+    """Generate (or resume) the corpus in `out`."""
+    from ..facemodel.ict import load_ict
+    from .store import CorpusWriter
+
+    if config.identities < 1:
+        raise ShapeError(f"--identities must be at least 1, got {config.identities}")
+    if config.size < 32:
+        raise ShapeError(f"--size must be at least 32, got {config.size}")
+    model = load_ict(config.face_model)  # fails early, with the message that says how to get it
+    writer, stored = CorpusWriter.open(out, config.size, EXPRESSION_NAMES, model.expression_names, config.meta(),
+                                       maps_per_shard=config.maps_per_shard, split_seed=config.seed)
+    todo = [i for i in range(config.identities) if i not in stored]
+    t0 = time.perf_counter()
+    epes = []
+    done = config.identities - len(todo)
+    if progress:
+        progress(done, config.identities)
+    args = [(i, config.seed, config.misalign_px, config.align) for i in todo]
+    if config.workers > 1 and len(todo) > 1:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(config.workers, _init_worker, (config.face_model, config.size)) as pool:
+            for item in pool.imap(_star_make_identity, args, chunksize=1):
+                _store(writer, item, epes)
+                done += 1
+                if progress:
+                    progress(done, config.identities)
+    else:
+        _init_worker(config.face_model, config.size)
+        for a in args:
+            _store(writer, make_identity(*a), epes)
+            done += 1
+            if progress:
+                progress(done, config.identities)
+    path = writer.close()
+    dt = time.perf_counter() - t0
+    n_maps = len(todo) * len(EXPRESSION_NAMES)
+    before = [e[0] for e in epes if e[0] is not None]
+    after = [e[1] for e in epes if e[1] is not None]
+    return SynthReport(Path(path), config.identities, len(todo), n_maps, dt, n_maps / dt if dt > 0 else 0.0,
+                       float(np.mean(before)) if before else None, float(np.mean(after)) if after else None)
+
+
+def _star_make_identity(a):
+    return make_identity(*a)
+
+
+def _store(writer, item: dict, epes: list) -> None:
+    writer.write_identity(item["identity"], item["maps"], item["ages"], item["expressions"], item["codes"],
+                          item["seeds"])
+    epes.append(item["epe"])
