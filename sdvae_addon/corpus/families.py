@@ -59,8 +59,8 @@ FAMILY_DRIVERS: dict[str, dict[str, float]] = _drivers()
 FAMILIES: tuple[str, ...] = tuple(FAMILY_DRIVERS)
 
 # Depth (mm) at full activation for a 42-year-old of average skin, and the furrow width (Gaussian sigma, texels).
-BASE_DEPTH_MM = {"forehead": 0.30, "glabella": 0.45, "crows_feet": 0.15, "under_eye": 0.08, "bunny": 0.16,
-                 "nasolabial": 0.28, "marionette": 0.15, "perioral": 0.11, "chin": 0.08, "neck": 0.16}
+BASE_DEPTH_MM = {"forehead": 0.30, "glabella": 0.45, "crows_feet": 0.15, "under_eye": 0.12, "bunny": 0.22,
+                 "nasolabial": 0.28, "marionette": 0.15, "perioral": 0.2, "chin": 0.1, "neck": 0.16}
 WIDTH_PX = {"forehead": (0.9, 1.5), "glabella": (0.8, 1.2), "crows_feet": (0.6, 0.95), "under_eye": (0.6, 0.9),
             "bunny": (0.6, 0.9), "nasolabial": (1.8, 2.8), "marionette": (1.1, 1.6), "perioral": (0.55, 0.8),
             "chin": (0.8, 1.1), "neck": (1.0, 1.6)}

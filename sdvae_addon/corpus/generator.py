@@ -104,7 +104,7 @@ class DetailGenerator:
         # Skin texture: pores, fine relief and mid-frequency relief, stronger on the nose, cheeks and brows.
         rough = float(rng.lognormal(0.0, 0.1))
         pore = pores(rng, self._pore_density * rng.uniform(0.6, 0.9), rng.uniform(0.09, 0.12))
-        pore -= pores(rng, np.full_like(self._pore_density, 0.04), rng.uniform(0.09, 0.13))  # papules, follicles
+        pore -= pores(rng, np.full_like(self._pore_density, 0.09), rng.uniform(0.1, 0.14))  # papules, follicles
         pore += band_noise(rng, self.size, 0.7) * rng.uniform(0.02, 0.026)
         pore += band_noise(rng, self.size, 1.8) * rng.uniform(0.016, 0.022)
         pore += self._brow_hair * band_noise(rng, self.size, 0.6) * rng.uniform(0.05, 0.09)
@@ -242,6 +242,17 @@ class DetailGenerator:
         act = activation_curve(self.drivers @ code)
         return (GLOBAL_GAIN * ident.gain * (act * (0.5 + 0.8 * af) + ident.persist * af**1.5)).astype(np.float32)
 
+    def dynamic_map(self, ident: Identity, code: np.ndarray, age: float) -> np.ndarray:
+        """(H, W) mm before scaling and high-pass: the wrinkle families at this code and age."""
+        return np.tensordot(self.family_depths(ident, code, age), ident.layers, axes=1)
+
+    def static_map(self, ident: Identity, age: float) -> np.ndarray:
+        """(H, W) mm before scaling and high-pass: static lines (onset groups), pores, texture and moles."""
+        af = age_factor(age)
+        ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * af)
+        return (np.tensordot(ramps.astype(np.float32), ident.static, axes=1) + ident.pores * (1.0 + 0.3 * af)
+                + ident.moles)
+
     def render(self, ident: Identity, code, age: float | None = None, high_pass: bool = True) -> np.ndarray:
         """(H, W) float32 mm: the identity's detail at an expression code (E,) and age (default: its own)."""
         code = np.asarray(code, np.float32)
@@ -252,12 +263,7 @@ class DetailGenerator:
         age = ident.age if age is None else float(age)
         if not np.isfinite(age) or not 0.0 <= age <= 120.0:
             raise ShapeError(f"age must be a number of years in [0, 120], got {age}")
-        af = age_factor(age)
-        depths = self.family_depths(ident, code, age)
-        m = np.tensordot(depths, ident.layers, axes=1)
-        ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * af)
-        m += np.tensordot(ramps.astype(np.float32), ident.static, axes=1)
-        m += ident.pores * (1.0 + 0.3 * af) + ident.moles
+        m = self.dynamic_map(ident, code, age) + self.static_map(ident, age)
         m *= OUTPUT_SCALE
         if high_pass:
             m = highpass(m, self.anatomy.face_mask)

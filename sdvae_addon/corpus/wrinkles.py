@@ -30,7 +30,7 @@ def taper(n: int, power: float = 0.6) -> np.ndarray:
     return (np.sin(np.pi * t) ** power).astype(np.float32)
 
 
-def draw_furrows(size: int, furrows: list[Furrow], shoulder: float = 0.35) -> np.ndarray:
+def draw_furrows(size: int, furrows: list[Furrow], shoulder: float = 0.45) -> np.ndarray:
     """(H, W) float32 mm: the sum of furrow cross-sections (a Gaussian valley with slight raised shoulders).
 
     Each furrow is evaluated only inside its bounding box; distance and the along-curve parameter come from the
