@@ -11,7 +11,9 @@ SRC := $(shell git ls-files '*.py' '*.toml' 2>/dev/null | grep -v '^tests/')
 # The face model: the shared archive where there is one (tests and CI), else the upstream download.
 ICT_ARCHIVE ?= $(wildcard ../shared/assets/ict-facekit/FaceXModel.tar.xz)
 
-.PHONY: venv build test demo facemodel clean lint
+CORPUS ?= data/corpus
+
+.PHONY: venv build test demo facemodel corpus clean lint
 
 venv: $(STAMP)
 
@@ -33,6 +35,9 @@ facemodel: $(STAMP)
 
 demo: $(ZIP) facemodel
 	$(PY) scripts/demo.py --zip $(ZIP) --out out/demo
+
+corpus: $(STAMP) facemodel
+	$(PY) -m sdvae_addon synth --out $(CORPUS) --identities 605 --seed 0
 
 lint: $(STAMP)
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .

@@ -27,9 +27,18 @@ _MATERIALS = {
     "overlay": ((1.0, 1.0, 1.0, 0.0), 0.1),  # eye occlusion, lacrimal fluid, eye blend: invisible in the preview
 }
 _GROUP_TO_MATERIAL = {
-    "M_Face": "skin", "M_BackHead": "skin", "M_GumsTongue": "gums", "M_Teeth": "teeth",
-    "M_ScleraLeft": "sclera", "M_ScleraRight": "sclera", "M_IrisLeft": "iris", "M_IrisRight": "iris",
-    "M_LacrimalFluid": "overlay", "M_EyeBlend": "overlay", "M_EyeOcclusion": "overlay", "M_EyeLashes": "lashes",
+    "M_Face": "skin",
+    "M_BackHead": "skin",
+    "M_GumsTongue": "gums",
+    "M_Teeth": "teeth",
+    "M_ScleraLeft": "sclera",
+    "M_ScleraRight": "sclera",
+    "M_IrisLeft": "iris",
+    "M_IrisRight": "iris",
+    "M_LacrimalFluid": "overlay",
+    "M_EyeBlend": "overlay",
+    "M_EyeOcclusion": "overlay",
+    "M_EyeLashes": "lashes",
 }
 
 
@@ -209,8 +218,9 @@ def set_subdivision(ob, level: int) -> None:
         sub.levels = sub.render_levels = level
 
 
-def build_face_object(context, model, name: str = "SDVAE Face", level: int = 1, map_size: int = 256,
-                      identity=None) -> bpy.types.Object:
+def build_face_object(
+    context, model, name: str = "SDVAE Face", level: int = 1, map_size: int = 256, identity=None
+) -> bpy.types.Object:
     """Create and link the face object; everything is created first and linked last, so a failure adds nothing."""
     created: list = []  # (collection, datablock) to remove if anything fails
     try:

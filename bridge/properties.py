@@ -31,27 +31,52 @@ class SDVAE_PG_float(bpy.types.PropertyGroup):
 class SDVAE_PG_object(bpy.types.PropertyGroup):
     is_face: BoolProperty(name="SDVAE face", description="This object was made by Add SDVAE Face", default=False)
     model_id: StringProperty(name="Face model", description="The large-scale face model the mesh comes from")
-    checkpoint: StringProperty(name="Detail model", description="Name or path of the SDVAE checkpoint",
-                               default="default")
+    checkpoint: StringProperty(
+        name="Detail model", description="Name or path of the SDVAE checkpoint", default="default"
+    )
     age_years: FloatProperty(
-        name="Age", description="Apparent age in years (16-68 is the trained range; outside it is extrapolation)",
-        default=30.0, min=0.0, max=110.0, soft_min=10.0, soft_max=90.0, subtype="TIME_ABSOLUTE", unit="NONE")
-    identity_code: CollectionProperty(type=SDVAE_PG_float, name="Identity code",
-                                      description="The SDVAE identity latent code of this face")
-    image: PointerProperty(type=bpy.types.Image, name="Detail map",
-                           description="Float image (mm) that the Displace modifier reads")
-    subdivision_level: IntProperty(name="Subdivision", description="Subdivision Surface level under the detail",
-                                   default=1, min=0, max=4, update=_update_subdivision)
-    detail_strength: FloatProperty(name="Strength", description="Multiplier of the detail map (1 = its millimetres)",
-                                   default=1.0, soft_min=0.0, soft_max=3.0, update=_update_strength)
+        name="Age",
+        description="Apparent age in years (16-68 is the trained range; outside it is extrapolation)",
+        default=30.0,
+        min=0.0,
+        max=110.0,
+        soft_min=10.0,
+        soft_max=90.0,
+        subtype="TIME_ABSOLUTE",
+        unit="NONE",
+    )
+    identity_code: CollectionProperty(
+        type=SDVAE_PG_float, name="Identity code", description="The SDVAE identity latent code of this face"
+    )
+    image: PointerProperty(
+        type=bpy.types.Image, name="Detail map", description="Float image (mm) that the Displace modifier reads"
+    )
+    subdivision_level: IntProperty(
+        name="Subdivision",
+        description="Subdivision Surface level under the detail",
+        default=1,
+        min=0,
+        max=4,
+        update=_update_subdivision,
+    )
+    detail_strength: FloatProperty(
+        name="Strength",
+        description="Multiplier of the detail map (1 = its millimetres)",
+        default=1.0,
+        soft_min=0.0,
+        soft_max=3.0,
+        update=_update_strength,
+    )
 
 
 class SDVAE_AddonPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_PACKAGE
 
     ict_facekit_path: StringProperty(
-        name="ICT-FaceKit", subtype="FILE_PATH",
-        description="FaceXModel folder or its .tar.xz archive (empty: $SDVAE_ICT_FACEKIT, then the user cache)")
+        name="ICT-FaceKit",
+        subtype="FILE_PATH",
+        description="FaceXModel folder or its .tar.xz archive (empty: $SDVAE_ICT_FACEKIT, then the user cache)",
+    )
 
     def draw(self, context):
         from ..sdvae_addon.errors import SdvaeError

@@ -11,15 +11,19 @@ from ..sdvae_addon.errors import SdvaeError
 class SDVAE_OT_add_face(bpy.types.Operator):
     bl_idname = "sdvae.add_face"
     bl_label = "SDVAE Face"
-    bl_description = ("Add the ICT-FaceKit face with one shape key per expression, a Subdivision Surface and a "
-                      "Displace modifier fed by a detail map in millimetres")
+    bl_description = (
+        "Add the ICT-FaceKit face with one shape key per expression, a Subdivision Surface and a "
+        "Displace modifier fed by a detail map in millimetres"
+    )
     bl_options = {"REGISTER", "UNDO"}
 
     name: StringProperty(name="Name", default="SDVAE Face")
-    subdivision_level: IntProperty(name="Subdivision", description="Subdivision Surface level under the detail",
-                                   default=1, min=0, max=4)
-    map_size: IntProperty(name="Map size", description="Detail map resolution in pixels (square)",
-                          default=256, min=16, max=4096)
+    subdivision_level: IntProperty(
+        name="Subdivision", description="Subdivision Surface level under the detail", default=1, min=0, max=4
+    )
+    map_size: IntProperty(
+        name="Map size", description="Detail map resolution in pixels (square)", default=256, min=16, max=4096
+    )
 
     @classmethod
     def poll(cls, context):
@@ -33,8 +37,9 @@ class SDVAE_OT_add_face(bpy.types.Operator):
 
         try:
             model = assets.face_model(context)
-            ob = face_object.build_face_object(context, model, name=self.name, level=self.subdivision_level,
-                                               map_size=self.map_size)
+            ob = face_object.build_face_object(
+                context, model, name=self.name, level=self.subdivision_level, map_size=self.map_size
+            )
         except SdvaeError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}

@@ -14,11 +14,15 @@ class SDVAE_OT_test_pattern(bpy.types.Operator):
     bl_description = "Fill the active face's detail map with a test pattern (UV grid, a 0.3 mm bump, or zero)"
     bl_options = {"REGISTER", "UNDO"}
 
-    pattern: EnumProperty(name="Pattern", items=(
-        ("grid", "UV Grid", "Raised lines every 1/16 in UV, 0.6 mm, with a marker at UV (0.75, 0.75)"),
-        ("bump", "Bump", "A 0.3 mm Gaussian bump at UV (0.5, 0.5)"),
-        ("zero", "Zero", "Clear the map"),
-    ), default="grid")
+    pattern: EnumProperty(
+        name="Pattern",
+        items=(
+            ("grid", "UV Grid", "Raised lines every 1/16 in UV, 0.6 mm, with a marker at UV (0.75, 0.75)"),
+            ("bump", "Bump", "A 0.3 mm Gaussian bump at UV (0.5, 0.5)"),
+            ("zero", "Zero", "Clear the map"),
+        ),
+        default="grid",
+    )
 
     @classmethod
     def poll(cls, context):

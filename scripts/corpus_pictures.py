@@ -48,8 +48,11 @@ def contact_sheet(gen, table, names, identities, seed, px=96) -> Image.Image:
 
 
 def age_sweep(gen, ident, table, names, ages, px=150) -> Image.Image:
-    rows = [("neutral", table[0]), ("smile", table[names.index("smile")]),
-            ("brow raiser", table[names.index("brow_raiser")])]
+    rows = [
+        ("neutral", table[0]),
+        ("smile", table[names.index("smile")]),
+        ("brow raiser", table[names.index("brow_raiser")]),
+    ]
     tiles = [[to_image(gen.render(ident, code, age), px) for age in ages] for _, code in rows]
     th, gap = tiles[0][0].height, GAP
     left, top = 80, 18
@@ -102,11 +105,13 @@ def main(argv=None) -> int:
     table = expression_table(model.expression_names)
     identities = [gen.identity(args.seed, i) for i in range(6)]
     args.out.mkdir(parents=True, exist_ok=True)
-    contact_sheet(gen, table, EXPRESSION_NAMES, identities, args.seed).save(args.out / "corpus_contact_sheet.png",
-                                                                            optimize=True)
+    contact_sheet(gen, table, EXPRESSION_NAMES, identities, args.seed).save(
+        args.out / "corpus_contact_sheet.png", optimize=True
+    )
     old = max(identities, key=lambda i: i.age)
-    age_sweep(gen, old, table, EXPRESSION_NAMES, [16, 30, 45, 60, 68, 80]).save(args.out / "corpus_age_sweep.png",
-                                                                               optimize=True)
+    age_sweep(gen, old, table, EXPRESSION_NAMES, [16, 30, 45, 60, 68, 80]).save(
+        args.out / "corpus_age_sweep.png", optimize=True
+    )
     if args.render:
         import tomllib
 

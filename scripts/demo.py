@@ -44,8 +44,9 @@ def enable_extension(bpy, zip_path: Path):
         return
     if not zip_path.exists():
         raise SystemExit(f"extension zip {zip_path} not found: run `make build` first")
-    if bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo="user_default",
-                                                enable_on_install=True) != {"FINISHED"}:
+    if bpy.ops.extensions.package_install_files(
+        filepath=str(zip_path), repo="user_default", enable_on_install=True
+    ) != {"FINISHED"}:
         raise SystemExit(f"could not install {zip_path}")
 
 
@@ -68,8 +69,11 @@ def stage(bpy, face, resolution, samples):
     cam.location = (target[0] + 0.8 * math.sin(ang), target[1] - 0.8 * math.cos(ang), target[2] + 0.07)
     look_at(cam, target)
     scene.camera = cam
-    for name, loc, energy, size in (("Key", (-0.45, -0.35, 0.35), 30.0, 0.25), ("Fill", (0.6, -0.5, 0.05), 5.0, 0.6),
-                                    ("Rim", (0.2, 0.5, 0.4), 15.0, 0.3)):
+    for name, loc, energy, size in (
+        ("Key", (-0.45, -0.35, 0.35), 30.0, 0.25),
+        ("Fill", (0.6, -0.5, 0.05), 5.0, 0.6),
+        ("Rim", (0.2, 0.5, 0.4), 15.0, 0.3),
+    ):
         light = bpy.data.lights.new(name, "AREA")
         light.energy, light.size = energy, size
         ob = bpy.data.objects.new(name, light)

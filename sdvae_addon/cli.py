@@ -29,18 +29,25 @@ def cmd_info(args) -> int:
     info: dict = {
         "sdvae": version(),
         "python": platform.python_version(),
-        "packages": {p: _pkg_version(p) for p in ("numpy", "torch", "bpy", "openexr", "onnxruntime", "trimesh",
-                                                   "safetensors", "scipy", "pillow")},
+        "packages": {
+            p: _pkg_version(p)
+            for p in ("numpy", "torch", "bpy", "openexr", "onnxruntime", "trimesh", "safetensors", "scipy", "pillow")
+        },
         "cache_dir": str(ict.user_cache_dir()),
     }
     try:
         located = ict.locate_ict(args.ict_facekit)
         model = ict.load_ict(located.path)
         info["ict_facekit"] = {
-            "found": True, "path": str(located.path), "how": located.how,
-            "vertices": model.num_vertices, "polygons": model.topology.num_polygons,
-            "identity_modes": model.num_identities, "expressions": list(model.expression_names),
-            "num_expressions": model.num_expressions, "landmarks": int(len(model.landmark_vertices)),
+            "found": True,
+            "path": str(located.path),
+            "how": located.how,
+            "vertices": model.num_vertices,
+            "polygons": model.topology.num_polygons,
+            "identity_modes": model.num_identities,
+            "expressions": list(model.expression_names),
+            "num_expressions": model.num_expressions,
+            "landmarks": int(len(model.landmark_vertices)),
             "skin_vertices": int(len(model.skin_vertices)),
         }
     except SdvaeError as e:
@@ -53,8 +60,10 @@ def cmd_info(args) -> int:
         print(f"  {k:12s} {v or 'not installed'}")
     f = info["ict_facekit"]
     if f["found"]:
-        print(f"ICT-FaceKit: {f['path']} ({f['how']}): {f['vertices']} vertices, {f['identity_modes']} identity "
-              f"modes, {f['num_expressions']} expressions")
+        print(
+            f"ICT-FaceKit: {f['path']} ({f['how']}): {f['vertices']} vertices, {f['identity_modes']} identity "
+            f"modes, {f['num_expressions']} expressions"
+        )
     else:
         print(f"ICT-FaceKit: not found: {f['error']}")
     return 0
@@ -105,14 +114,24 @@ def cmd_synth(args) -> int:
         raise SdvaeError("synth needs --out DIR and --identities N (or --stats DIR to measure a corpus)")
     from .corpus.synth import SynthConfig, synthesize
 
-    config = SynthConfig(identities=args.identities, seed=args.seed, size=args.size, misalign_px=args.misalign_px,
-                         align=args.align, workers=args.workers, face_model=args.ict_facekit)
+    config = SynthConfig(
+        identities=args.identities,
+        seed=args.seed,
+        size=args.size,
+        misalign_px=args.misalign_px,
+        align=args.align,
+        workers=args.workers,
+        face_model=args.ict_facekit,
+    )
     report = synthesize(args.out, config, progress=_progress_bar("identities", "id"))
     out = {k: (str(v) if k == "path" else v) for k, v in vars(report).items()}
-    print(json.dumps(out, indent=2) if args.json else
-          f"{report.path}: {report.identities} identities ({report.generated} generated now), {report.maps} maps in "
-          f"{report.seconds:.1f} s = {report.maps_per_s:.0f} maps/s; misalignment "
-          f"{report.epe_before_px or 0:.2f} px -> {report.epe_after_px or 0:.3f} px after alignment")
+    print(
+        json.dumps(out, indent=2)
+        if args.json
+        else f"{report.path}: {report.identities} identities ({report.generated} generated now), {report.maps} maps in "
+        f"{report.seconds:.1f} s = {report.maps_per_s:.0f} maps/s; misalignment "
+        f"{report.epe_before_px or 0:.2f} px -> {report.epe_after_px or 0:.3f} px after alignment"
+    )
     return 0
 
 
@@ -131,9 +150,35 @@ def _synth_stats(args) -> int:
         ids = np.unique(corpus.identity)
         keep = ids[:: max(1, int(np.ceil(len(idx) / args.max_maps)))]
         idx = idx[np.isin(corpus.identity, keep)]
-    stats = corpus_stats((corpus.map(int(i)) for i in idx), anatomy.core_mask, corpus.identity[idx],
-                         corpus.expression[idx], tuple(corpus.expression_names))
+    stats = corpus_stats(
+        (corpus.map(int(i)) for i in idx),
+        anatomy.core_mask,
+        corpus.identity[idx],
+        corpus.expression[idx],
+        tuple(corpus.expression_names),
+    )
     print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
+    return 0
+
+
+def cmd_facescape(args) -> int:
+    from .corpus.facescape_import import import_facescape
+    from .facemodel.ict import load_ict
+
+    names = load_ict(args.ict_facekit).expression_names
+    report = import_facescape(
+        args.root,
+        args.info,
+        args.out,
+        names,
+        size=args.size,
+        crop=tuple(args.crop),
+        align=args.align,
+        progress=_progress_bar("subjects", "subject"),
+    )
+    print(
+        f"{args.out}: {report.subjects} subjects, {report.maps} maps ({report.skipped_expressions} expressions missing)"
+    )
     return 0
 
 
@@ -151,8 +196,9 @@ def cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m sdvae_addon",
-                                 description="SDVAE facial detail for Blender: command-line tools of the core.")
+    ap = argparse.ArgumentParser(
+        prog="python -m sdvae_addon", description="SDVAE facial detail for Blender: command-line tools of the core."
+    )
     ap.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -161,29 +207,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive (default: the search order)")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("fetch", help="download and verify an asset into the user cache",
-                       description="Download the ICT-FaceKit repository archive at the pinned commit, verify every "
-                                   "FaceXModel file against embedded SHA-256 sums and install it into the user cache. "
-                                   "Offline, pass --from-file with that archive or an archive of FaceXModel/.")
+    p = sub.add_parser(
+        "fetch",
+        help="download and verify an asset into the user cache",
+        description="Download the ICT-FaceKit repository archive at the pinned commit, verify every "
+        "FaceXModel file against embedded SHA-256 sums and install it into the user cache. "
+        "Offline, pass --from-file with that archive or an archive of FaceXModel/.",
+    )
     p.add_argument("asset", choices=["ict-facekit"])
     p.add_argument("--from-file", metavar="ARCHIVE", help="use a local archive instead of downloading")
     p.add_argument("--force", action="store_true", help="reinstall even if a verified copy is installed")
     p.set_defaults(func=cmd_fetch)
 
-    p = sub.add_parser("synth", help="generate a synthetic detail corpus (or --stats DIR: measure one)",
-                       description="Generate N synthetic identities x the 20 FaceScape expressions as 256x256 detail "
-                                   "maps in mm in ICT-FaceKit's UV layout, with per-map identity, age, expression "
-                                   "code and seed; misregistered and re-aligned with DIS optical flow as the paper "
-                                   "preprocesses real scans; sharded float16 with a manifest and a 90/10 split by "
-                                   "identity. Deterministic for a seed; rerun the same command to resume. "
-                                   "--stats DIR prints the statistics measured on real FaceScape maps, side by side.")
+    p = sub.add_parser(
+        "synth",
+        help="generate a synthetic detail corpus (or --stats DIR: measure one)",
+        description="Generate N synthetic identities x the 20 FaceScape expressions as 256x256 detail "
+        "maps in mm in ICT-FaceKit's UV layout, with per-map identity, age, expression "
+        "code and seed; misregistered and re-aligned with DIS optical flow as the paper "
+        "preprocesses real scans; sharded float16 with a manifest and a 90/10 split by "
+        "identity. Deterministic for a seed; rerun the same command to resume. "
+        "--stats DIR prints the statistics measured on real FaceScape maps, side by side.",
+    )
     p.add_argument("--out", metavar="DIR", help="corpus folder to write (or resume)")
     p.add_argument("--identities", type=int, metavar="N", help="number of identities (the paper: 605)")
     p.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
     p.add_argument("--size", type=int, default=256, help="map size in texels (default 256)")
     p.add_argument("--misalign-px", type=float, default=1.5, help="UV misregistration to apply and correct, texels")
-    p.add_argument("--align", action=argparse.BooleanOptionalAction, default=True,
-                   help="align expressions to neutral with DIS optical flow (default on)")
+    p.add_argument(
+        "--align",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="align expressions to neutral with DIS optical flow (default on)",
+    )
     p.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)), help="worker processes")
     p.add_argument("--stats", metavar="DIR", help="print statistics of the corpus in DIR instead of generating")
     p.add_argument("--max-maps", type=int, default=0, help="with --stats: use at most this many maps (0: all)")
@@ -191,10 +247,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive (default: the search order)")
     p.set_defaults(func=cmd_synth)
 
-    p = sub.add_parser("bench", help="measure and print figures (medians)",
-                       description="facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "
-                                   "detail composition, numpy and torch; medians over --repeat runs.")
-    p.add_argument("name", choices=["facemodel"])
+    p = sub.add_parser(
+        "facescape",
+        help="convert FaceScape TU displacement maps (licence holders) into a corpus",
+        description="Read FaceScape's TU-model displacement PNGs (<root>/<id>/dpmap/<k>_<name>.png, "
+        "4096^2 uint16, mm = (px - 32768)/32768 x 0.914) and the ages of info_list_v1.txt; "
+        "crop to the face, resize to --size, high-pass and align each expression to the "
+        "neutral map; write the same corpus format as `synth`. The face crop of "
+        "FaceScape's UV layout could not be verified here: look at your maps and set "
+        "--crop.",
+    )
+    p.add_argument("--root", required=True, help="the TU models folder (one folder per subject id)")
+    p.add_argument("--info", required=True, help="info_list_v1.txt (subject ages)")
+    p.add_argument("--out", required=True, help="corpus folder to write (or resume)")
+    p.add_argument(
+        "--crop",
+        type=float,
+        nargs=4,
+        default=[0.0, 0.0, 1.0, 1.0],
+        metavar=("U0", "V0", "U1", "V1"),
+        help="face box in UV fractions, v up (default: the whole map)",
+    )
+    p.add_argument("--size", type=int, default=256, help="map size in texels (default 256)")
+    p.add_argument(
+        "--align",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="align expressions to neutral with DIS optical flow (default on)",
+    )
+    p.add_argument("--ict-facekit", metavar="PATH", help="face model whose 53 blendshape names code expressions")
+    p.set_defaults(func=cmd_facescape)
+
+    p = sub.add_parser(
+        "bench",
+        help="measure and print figures (medians)",
+        description="facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "
+        "detail composition, numpy and torch. synth: corpus generation in maps/s (24 "
+        "identities, 2 workers, alignment included) and the time of its parts. Medians "
+        "over --repeat runs.",
+    )
+    p.add_argument("name", choices=["facemodel", "synth"])
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeat", type=int, default=5, help="runs per timing (median reported)")
     p.set_defaults(func=cmd_bench)

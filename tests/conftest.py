@@ -62,8 +62,9 @@ def addon(extension_zip):
     import bpy
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    result = bpy.ops.extensions.package_install_files(filepath=str(extension_zip), repo="user_default",
-                                                      enable_on_install=True)
+    result = bpy.ops.extensions.package_install_files(
+        filepath=str(extension_zip), repo="user_default", enable_on_install=True
+    )
     assert result == {"FINISHED"}, result
     pkg = importlib.import_module("bl_ext.user_default.sdvae")
     yield pkg

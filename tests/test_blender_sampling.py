@@ -51,6 +51,10 @@ def test_displace_sampling_matches_core(extension):
         np.testing.assert_allclose(core, blender, atol=2e-6)
         assert np.abs(blender[:80]).max() > 0.05  # the border band reads real values, not zeros
     finally:
-        for coll, block in ((bpy.data.objects, ob), (bpy.data.meshes, me), (bpy.data.textures, tex),
-                            (bpy.data.images, img)):
+        for coll, block in (
+            (bpy.data.objects, ob),
+            (bpy.data.meshes, me),
+            (bpy.data.textures, tex),
+            (bpy.data.images, img),
+        ):
             coll.remove(block)

@@ -14,8 +14,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def run(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "sdvae_addon", *args], cwd=ROOT, capture_output=True, text=True,
-                          env={**os.environ, **(env or {})}, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "sdvae_addon", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+        timeout=300,
+    )
 
 
 def test_info_json(ict_model):
@@ -38,8 +44,9 @@ def test_info_without_model_reports_how_to_get_it(tmp_path):
 
 
 def test_project_error_exits_2_without_traceback(tmp_path):
-    out = run("fetch", "ict-facekit", "--from-file", str(tmp_path / "missing.tar.xz"),
-              env={"SDVAE_CACHE_DIR": str(tmp_path)})
+    out = run(
+        "fetch", "ict-facekit", "--from-file", str(tmp_path / "missing.tar.xz"), env={"SDVAE_CACHE_DIR": str(tmp_path)}
+    )
     assert out.returncode == 2
     assert out.stderr.startswith("error: ") and "Traceback" not in out.stderr
     assert "file not found" in out.stderr

@@ -46,10 +46,18 @@ def test_deterministic_for_a_seed(gen, table):
 
 # family -> its main blendshape, and where anatomy puts it (checked against the landmarks in UV)
 FAMILY_CASES = {
-    "forehead_R": "browInnerUp_R", "forehead_L": "browOuterUp_L", "glabella": "browDown_L",
-    "crows_feet_L": "eyeSquint_L", "crows_feet_R": "eyeSquint_R", "under_eye_R": "cheekSquint_R",
-    "bunny_L": "noseSneer_L", "nasolabial_R": "mouthSmile_R", "marionette_L": "mouthFrown_L",
-    "perioral": "mouthPucker", "chin": "mouthShrugLower", "neck": "jawOpen",
+    "forehead_R": "browInnerUp_R",
+    "forehead_L": "browOuterUp_L",
+    "glabella": "browDown_L",
+    "crows_feet_L": "eyeSquint_L",
+    "crows_feet_R": "eyeSquint_R",
+    "under_eye_R": "cheekSquint_R",
+    "bunny_L": "noseSneer_L",
+    "nasolabial_R": "mouthSmile_R",
+    "marionette_L": "mouthFrown_L",
+    "perioral": "mouthPucker",
+    "chin": "mouthShrugLower",
+    "neck": "jawOpen",
 }
 
 
@@ -135,8 +143,11 @@ def test_statistics_match_real_facescape(gen, table):
     exps = np.tile(np.arange(20), 25)
     stats = corpus_stats(maps, gen.anatomy.core_mask, ids, exps, EXPRESSION_NAMES)
     for key, (lo, hi) in FACESCAPE_REFERENCE.items():
-        value = stats["strong_expression_std_gain"] if key == "strong_expression_std_gain" else \
-            stats["summary"][key]["median"]
+        value = (
+            stats["strong_expression_std_gain"]
+            if key == "strong_expression_std_gain"
+            else stats["summary"][key]["median"]
+        )
         assert lo <= value <= hi, (key, value, (lo, hi))
     for name in ("brow_raiser", "brow_lower", "anger"):
         assert 0.05 < stats["std_gain_over_neutral"][name] < 0.4, name
@@ -151,8 +162,7 @@ def test_alignment_reduces_misregistration_5x(ict_model):
     assert before == pytest.approx(2.0, rel=0.1)
     assert before / after >= 5.0, (before, after)
     truth = synth.make_identity(4, seed=1, misalign_px=0.0, align=False)["maps"]
-    raw = [synth._WORKER["gen"].misalign(synth._WORKER["gen"].identity(1, 4), e, 2.0, truth[e])[0][0]
-           for e in (3, 9)]
+    raw = [synth._WORKER["gen"].misalign(synth._WORKER["gen"].identity(1, 4), e, 2.0, truth[e])[0][0] for e in (3, 9)]
     mask = synth._WORKER["gen"].anatomy.core_mask > 0.5
     for raw_map, e in zip(raw, (3, 9), strict=True):
         err_raw = np.sqrt(((raw_map - truth[e])[mask] ** 2).mean())
@@ -196,8 +206,10 @@ def test_synth_command_resumes_to_the_same_bytes(ict_model, tmp_path):
 def test_synth_and_stats_cli(ict_model, tmp_path):
     from sdvae_addon.cli import main
 
-    assert main(["synth", "--out", str(tmp_path / "c"), "--identities", "2", "--size", "64", "--workers", "1",
-                 "--json"]) == 0
+    assert (
+        main(["synth", "--out", str(tmp_path / "c"), "--identities", "2", "--size", "64", "--workers", "1", "--json"])
+        == 0
+    )
     assert main(["synth", "--stats", str(tmp_path / "c"), "--json"]) == 0
     manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
     assert manifest["complete"] and manifest["count"] == 40
@@ -216,8 +228,10 @@ def test_bad_input(gen, ict_model):
         expression_code({"smile_L": 1.0}, names)
     with pytest.raises(ShapeError, match="cannot read expression value"):
         parse_expression_arg("jawOpen=lots", names)
-    np.testing.assert_array_equal(parse_expression_arg("jawOpen=0.5, mouthSmile_LR=1", names),
-                                  expression_code({"jawOpen": 0.5, "mouthSmile_L": 1, "mouthSmile_R": 1}, names))
+    np.testing.assert_array_equal(
+        parse_expression_arg("jawOpen=0.5, mouthSmile_LR=1", names),
+        expression_code({"jawOpen": 0.5, "mouthSmile_L": 1, "mouthSmile_R": 1}, names),
+    )
     from sdvae_addon.corpus.synth import SynthConfig, synthesize
 
     with pytest.raises(ShapeError, match="at least 1"):

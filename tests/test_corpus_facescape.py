@@ -274,3 +274,28 @@ def test_file_names_match_the_expression_table():
     assert len(FACESCAPE_FILE_NAMES) == len(EXPRESSION_NAMES) == 20
     differ = [(a, b) for a, b in zip(FACESCAPE_FILE_NAMES, EXPRESSION_NAMES, strict=True) if a != b]
     assert differ == [("eye_closed", "eyes_closed")]
+
+
+def test_import_facescape_into_a_corpus(tmp_path):
+    """FaceScape -> the corpus format: the same storage, split and Dataset as the synthetic corpus."""
+    from sdvae_addon.corpus.facescape_import import import_facescape
+    from sdvae_addon.corpus.store import Corpus
+
+    rng = np.random.default_rng(0)
+    root = tmp_path / "tu"
+    for subject in (3, 7):
+        base = rng.normal(0, 0.1, (64, 64))
+        for k in (1, 2, 19):
+            px = np.clip(ZERO + (base + rng.normal(0, 0.01, base.shape)) / SCALE_MM * ZERO, 0, 65535)
+            write_png(root / str(subject) / "dpmap" / f"{k}_{FACESCAPE_FILE_NAMES[k - 1]}.png", px.astype(np.uint16))
+    info = tmp_path / "info_list_v1.txt"
+    info.write_text("3 m 25\n7 f 61\n")
+    report = import_facescape(root, info, tmp_path / "corpus", code_names(), size=32)
+    assert (report.subjects, report.maps, report.skipped_expressions) == (2, 6, 34)
+    corpus = Corpus(tmp_path / "corpus")
+    assert len(corpus) == 6 and corpus.size == 32 and corpus.meta["uv_layout"] == "facescape"
+    assert sorted(set(corpus.identity.tolist())) == [3, 7]
+    np.testing.assert_allclose(sorted(set(corpus.age.tolist())), [25.0, 61.0])
+    assert sorted(set(corpus.expression.tolist())) == [0, 1, 18]
+    m = corpus.map(0)
+    assert abs(float(m.mean())) < 0.01 and 0.03 < float(m.std()) < 0.15  # high-passed relief, in mm

@@ -31,8 +31,15 @@ def identity_data(i: int) -> dict:
 
 
 def writer_args(**kw) -> dict:
-    return {"size": SIZE, "expression_names": EXPR_NAMES, "code_names": CODE_NAMES, "meta": META,
-            "maps_per_shard": 12, "test_fraction": 0.3, "split_seed": 3} | kw
+    return {
+        "size": SIZE,
+        "expression_names": EXPR_NAMES,
+        "code_names": CODE_NAMES,
+        "meta": META,
+        "maps_per_shard": 12,
+        "test_fraction": 0.3,
+        "split_seed": 3,
+    } | kw
 
 
 def write_corpus(path, ids=range(N_IDS), close=True, **kw):
@@ -58,7 +65,8 @@ def test_round_trip_maps_and_index(corpus_dir, monkeypatch):
     assert len(c) == N_IDS * N_EXPR and c.size == SIZE
     assert c.expression_names == EXPR_NAMES and c.code_names == CODE_NAMES and c.meta == META
     assert sorted(p.name for p in (corpus_dir / "shards").iterdir()) == [
-        f"shard-{k:05d}.{ext}" for k in range(4) for ext in ("npy", "npz")]
+        f"shard-{k:05d}.{ext}" for k in range(4) for ext in ("npy", "npz")
+    ]
     assert [s["count"] for s in json.loads((corpus_dir / "manifest.json").read_text())["shards"]] == [8, 8, 8, 4]
     originals = np.concatenate([identity_data(i)["maps"] for i in range(N_IDS)])
     for i in range(len(c)):
@@ -194,8 +202,12 @@ def test_buffered_identities_are_lost_on_interruption(tmp_path):
 
 @pytest.mark.parametrize(
     ("change", "match"),
-    [({"size": 32}, r"size 16 != 32"), ({"meta": META | {"seed": 7}}, r"meta\['seed'\] 42 != 7"),
-     ({"expression_names": EXPR_NAMES[::-1]}, "expression_names"), ({"maps_per_shard": 5}, "maps_per_shard")],
+    [
+        ({"size": 32}, r"size 16 != 32"),
+        ({"meta": META | {"seed": 7}}, r"meta\['seed'\] 42 != 7"),
+        ({"expression_names": EXPR_NAMES[::-1]}, "expression_names"),
+        ({"maps_per_shard": 5}, "maps_per_shard"),
+    ],
 )
 def test_resume_with_other_settings_is_refused(tmp_path, change, match):
     write_corpus(tmp_path / "c", ids=range(3), close=False)

@@ -23,8 +23,13 @@ def test_manifest_validates_with_blender_cli():
 def test_zip_contents(extension_zip):
     names = zipfile.ZipFile(extension_zip).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
-    for required in ("sdvae_addon/facemodel/ict.py", "sdvae_addon/detail/compose.py", "operators/add_face.py",
-                     "panels/sidebar.py", "bridge/face_object.py"):
+    for required in (
+        "sdvae_addon/facemodel/ict.py",
+        "sdvae_addon/detail/compose.py",
+        "operators/add_face.py",
+        "panels/sidebar.py",
+        "bridge/face_object.py",
+    ):
         assert required in names, required
     for name in names:
         assert not name.startswith(("tests/", "tools/", "scripts/", ".ci/", "docs/", ".venv/", "dist/")), name

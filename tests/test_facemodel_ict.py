@@ -50,12 +50,16 @@ def test_linear_combination_and_batch(ict_model):
     exps = rng.uniform(0, 1, size=(3, 53)).astype(np.float32)
     batch = ict_model.vertices(ids, exps)
     assert batch.shape == (3, 26719, 3)
-    by_hand = (ict_model.neutral_cm + np.einsum("i,ivc->vc", ids[1], ict_model.identity_basis_cm)
-               + np.einsum("e,evc->vc", exps[1], ict_model.expression_basis_cm))
+    by_hand = (
+        ict_model.neutral_cm
+        + np.einsum("i,ivc->vc", ids[1], ict_model.identity_basis_cm)
+        + np.einsum("e,evc->vc", exps[1], ict_model.expression_basis_cm)
+    )
     np.testing.assert_allclose(batch[1], by_hand, atol=2e-4)
     few = ict_model.vertices(ids[0, :10])  # the first ten identity modes only
-    np.testing.assert_allclose(few, ict_model.neutral_cm + np.einsum("i,ivc->vc", ids[0, :10],
-                                                                       ict_model.identity_basis_cm[:10]), atol=2e-4)
+    np.testing.assert_allclose(
+        few, ict_model.neutral_cm + np.einsum("i,ivc->vc", ids[0, :10], ict_model.identity_basis_cm[:10]), atol=2e-4
+    )
 
 
 def test_torch_vertices_match_and_differentiate(ict_model):

@@ -344,18 +344,26 @@ def _core(shape=None, nan=False):
         ({"shape_bm_core": _core(nan=True)}, r"NaN or infinite values in 1 of 4 identity dimensions \(2\)"),
         ({"id_mean": np.zeros(N_ID + 1)}, r"id_mean has shape \(5,\).*expected \(4,\)"),
         ({"id_var": -np.ones(N_ID)}, r"id_var has negative entries"),
-        ({"fv_indices": np.array([[1, 2, V + 1]]), "ft_indices": np.array([[1, 2, 3]])}, r"fv_indices has 1 indices "
-         r"out of range \(min 1, max 31\); expected 1-based vertex indices in 1\.\.30"),
+        (
+            {"fv_indices": np.array([[1, 2, V + 1]]), "ft_indices": np.array([[1, 2, 3]])},
+            r"fv_indices has 1 indices "
+            r"out of range \(min 1, max 31\); expected 1-based vertex indices in 1\.\.30",
+        ),
         ({"fv_indices": np.array([[0, 1, 2]]), "ft_indices": np.array([[1, 2, 3]])}, r"a 0 suggests 0-based"),
-        ({"fv_indices": np.array([[1, 2, 3, 4, 5]]), "ft_indices": np.array([[1, 2, 3, 4, 5]])},
-         r"fv_indices has shape \(1, 5\); expected \(F, 3\) triangles or \(F, 4\) quads"),
+        (
+            {"fv_indices": np.array([[1, 2, 3, 4, 5]]), "ft_indices": np.array([[1, 2, 3, 4, 5]])},
+            r"fv_indices has shape \(1, 5\); expected \(F, 3\) triangles or \(F, 4\) quads",
+        ),
         ({"ft_indices": np.array([[1, 2, 3]])}, r"ft_indices has shape \(1, 3\); expected the shape of fv_indices"),
         ({"ft_indices": _grid_faces() + V}, r"ft_indices has \d+ indices out of range.*texcoord indices in 1\.\.30"),
         ({"texcoords": np.zeros((V, 3))}, r"texcoords has shape \(30, 3\).*expected \(T, 2\)"),
         ({"fv_indices": _grid_faces() + 0.5}, r"fv_indices has dtype float64; expected integer indices"),
         ({"lm_list_v16": np.arange(60)}, r"lm_list_v16 has 60 entries; expected 68"),
-        ({"lm_list_v16": np.r_[np.arange(67) % V, V + 5]}, r"lm_list_v16 holds indices 0\.\.35, outside the "
-         r"0-based vertex range 0\.\.29"),
+        (
+            {"lm_list_v16": np.r_[np.arange(67) % V, V + 5]},
+            r"lm_list_v16 holds indices 0\.\.35, outside the "
+            r"0-based vertex range 0\.\.29",
+        ),
         ({"lm_list_v16": np.r_[np.arange(67) % V, V]}, r"lm_list_v16 holds both 0 and V=30"),
     ],
 )

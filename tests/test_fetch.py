@@ -48,8 +48,13 @@ def _tar_with(tmp_path, files: dict[str, bytes]):
 
 def test_fetch_rejects_archive_that_fails_verification(tmp_path, monkeypatch):
     monkeypatch.setenv("SDVAE_CACHE_DIR", str(tmp_path / "cache"))
-    archive = _tar_with(tmp_path, {"ICT-FaceKit-x/FaceXModel/generic_neutral_mesh.obj": b"v 0 0 0\n",
-                                   "ICT-FaceKit-x/FaceXModel/vertex_indices.json": b"{}"})
+    archive = _tar_with(
+        tmp_path,
+        {
+            "ICT-FaceKit-x/FaceXModel/generic_neutral_mesh.obj": b"v 0 0 0\n",
+            "ICT-FaceKit-x/FaceXModel/vertex_indices.json": b"{}",
+        },
+    )
     with pytest.raises(AssetError, match=r"160 of 160 files fail verification"):
         fetch.fetch_ict_facekit(from_file=archive)
     assert not (tmp_path / "cache" / "ict-facekit" / "FaceXModel").exists()

@@ -50,7 +50,8 @@ def run(path=None, repeat: int = 5) -> dict:
     verts = model.vertices(ids, exps)
     m = uv_grid(256)
     out["compose_level0_numpy_ms_median"] = round(
-        _median_ms(lambda: compose_detail(verts, model.topology, m, model.skin_mask()), repeat), 1)
+        _median_ms(lambda: compose_detail(verts, model.topology, m, model.skin_mask()), repeat), 1
+    )
     try:
         import torch
 
@@ -59,7 +60,8 @@ def run(path=None, repeat: int = 5) -> dict:
         out["vertices_torch_ms_median"] = round(_median_ms(lambda: model.vertices(ti, te), repeat), 2)
         tv, tm = torch.from_numpy(verts), torch.from_numpy(m)
         out["compose_level0_torch_ms_median"] = round(
-            _median_ms(lambda: compose_detail(tv, model.topology, tm, model.skin_mask()), repeat), 1)
+            _median_ms(lambda: compose_detail(tv, model.topology, tm, model.skin_mask()), repeat), 1
+        )
     except ImportError:
         pass
     return out

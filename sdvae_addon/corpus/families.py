@@ -19,10 +19,24 @@ __all__ = ["bezier", "taper"]  # re-exported for the generator's anatomy strokes
 
 SIDES = {"R": -1.0, "L": 1.0}  # direction of "lateral" in u
 _LM = {  # Multi-PIE landmark indices per side
-    "R": {"brow_outer": 17, "brow_inner": 21, "eye_outer": 36, "eye_inner": 39, "lower_lid": (40, 41),
-          "wing": 31, "corner": 48},
-    "L": {"brow_outer": 26, "brow_inner": 22, "eye_outer": 45, "eye_inner": 42, "lower_lid": (46, 47),
-          "wing": 35, "corner": 54},
+    "R": {
+        "brow_outer": 17,
+        "brow_inner": 21,
+        "eye_outer": 36,
+        "eye_inner": 39,
+        "lower_lid": (40, 41),
+        "wing": 31,
+        "corner": 48,
+    },
+    "L": {
+        "brow_outer": 26,
+        "brow_inner": 22,
+        "eye_outer": 45,
+        "eye_inner": 42,
+        "lower_lid": (46, 47),
+        "wing": 35,
+        "corner": 54,
+    },
 }
 
 
@@ -31,27 +45,74 @@ def _drivers() -> dict[str, dict[str, float]]:
     for s in SIDES:
         o = "L" if s == "R" else "R"
         d[f"forehead_{s}"] = {f"browInnerUp_{s}": 0.9, f"browOuterUp_{s}": 0.7}
-        d[f"crows_feet_{s}"] = {f"eyeSquint_{s}": 0.7, f"cheekSquint_{s}": 0.6, f"mouthSmile_{s}": 0.45,
-                                f"eyeBlink_{s}": 0.3, f"browDown_{s}": 0.25}
-        d[f"under_eye_{s}"] = {f"cheekSquint_{s}": 0.7, f"eyeSquint_{s}": 0.5, f"mouthSmile_{s}": 0.3,
-                               f"eyeBlink_{s}": 0.35}
+        d[f"crows_feet_{s}"] = {
+            f"eyeSquint_{s}": 0.7,
+            f"cheekSquint_{s}": 0.6,
+            f"mouthSmile_{s}": 0.45,
+            f"eyeBlink_{s}": 0.3,
+            f"browDown_{s}": 0.25,
+        }
+        d[f"under_eye_{s}"] = {
+            f"cheekSquint_{s}": 0.7,
+            f"eyeSquint_{s}": 0.5,
+            f"mouthSmile_{s}": 0.3,
+            f"eyeBlink_{s}": 0.35,
+        }
         d[f"bunny_{s}"] = {f"noseSneer_{s}": 1.0, f"browDown_{s}": 0.35}
-        d[f"nasolabial_{s}"] = {f"mouthSmile_{s}": 0.9, f"cheekSquint_{s}": 0.3, f"mouthUpperUp_{s}": 0.5,
-                                f"noseSneer_{s}": 0.3, "mouthRight" if s == "R" else "mouthLeft": 0.45,
-                                f"mouthStretch_{s}": 0.2, "jawRight" if s == "L" else "jawLeft": 0.3,
-                                f"cheekPuff_{s}": -0.6}
-        d[f"marionette_{s}"] = {f"mouthFrown_{s}": 1.0, f"mouthStretch_{s}": 0.3, f"mouthDimple_{s}": 0.7,
-                                "mouthRight" if s == "R" else "mouthLeft": 0.2, f"mouthPress_{s}": 0.2,
-                                f"mouthSmile_{o}": 0.0}
-    d["glabella"] = {"browDown_L": 0.55, "browDown_R": 0.55, "noseSneer_L": 0.15, "noseSneer_R": 0.15,
-                     "browInnerUp_L": 0.1, "browInnerUp_R": 0.1}
-    d["perioral"] = {"mouthPucker": 1.0, "mouthFunnel": 0.8, "mouthPress_L": 0.15, "mouthPress_R": 0.15,
-                     "mouthRollUpper": 0.35, "mouthRollLower": 0.35, "mouthLeft": 0.2, "mouthRight": 0.2,
-                     "jawForward": 0.25}
-    d["neck"] = {"jawOpen": 0.5, "mouthStretch_L": 0.4, "mouthStretch_R": 0.4, "mouthFrown_L": 0.25,
-                 "mouthFrown_R": 0.25, "mouthShrugLower": 0.15}  # platysma bands and submental folds
-    d["chin"] = {"mouthShrugLower": 1.0, "mouthPress_L": 0.15, "mouthPress_R": 0.15, "mouthFrown_L": 0.12,
-                 "mouthFrown_R": 0.12, "mouthPucker": 0.3, "jawForward": 0.2}
+        d[f"nasolabial_{s}"] = {
+            f"mouthSmile_{s}": 0.9,
+            f"cheekSquint_{s}": 0.3,
+            f"mouthUpperUp_{s}": 0.5,
+            f"noseSneer_{s}": 0.3,
+            "mouthRight" if s == "R" else "mouthLeft": 0.45,
+            f"mouthStretch_{s}": 0.2,
+            "jawRight" if s == "L" else "jawLeft": 0.3,
+            f"cheekPuff_{s}": -0.6,
+        }
+        d[f"marionette_{s}"] = {
+            f"mouthFrown_{s}": 1.0,
+            f"mouthStretch_{s}": 0.3,
+            f"mouthDimple_{s}": 0.7,
+            "mouthRight" if s == "R" else "mouthLeft": 0.2,
+            f"mouthPress_{s}": 0.2,
+            f"mouthSmile_{o}": 0.0,
+        }
+    d["glabella"] = {
+        "browDown_L": 0.55,
+        "browDown_R": 0.55,
+        "noseSneer_L": 0.15,
+        "noseSneer_R": 0.15,
+        "browInnerUp_L": 0.1,
+        "browInnerUp_R": 0.1,
+    }
+    d["perioral"] = {
+        "mouthPucker": 1.0,
+        "mouthFunnel": 0.8,
+        "mouthPress_L": 0.15,
+        "mouthPress_R": 0.15,
+        "mouthRollUpper": 0.35,
+        "mouthRollLower": 0.35,
+        "mouthLeft": 0.2,
+        "mouthRight": 0.2,
+        "jawForward": 0.25,
+    }
+    d["neck"] = {
+        "jawOpen": 0.5,
+        "mouthStretch_L": 0.4,
+        "mouthStretch_R": 0.4,
+        "mouthFrown_L": 0.25,
+        "mouthFrown_R": 0.25,
+        "mouthShrugLower": 0.15,
+    }  # platysma bands and submental folds
+    d["chin"] = {
+        "mouthShrugLower": 1.0,
+        "mouthPress_L": 0.15,
+        "mouthPress_R": 0.15,
+        "mouthFrown_L": 0.12,
+        "mouthFrown_R": 0.12,
+        "mouthPucker": 0.3,
+        "jawForward": 0.2,
+    }
     return {k: {n: w for n, w in v.items() if w != 0.0} for k, v in d.items()}
 
 
@@ -59,11 +120,30 @@ FAMILY_DRIVERS: dict[str, dict[str, float]] = _drivers()
 FAMILIES: tuple[str, ...] = tuple(FAMILY_DRIVERS)
 
 # Depth (mm) at full activation for a 42-year-old of average skin, and the furrow width (Gaussian sigma, texels).
-BASE_DEPTH_MM = {"forehead": 0.30, "glabella": 0.45, "crows_feet": 0.15, "under_eye": 0.12, "bunny": 0.22,
-                 "nasolabial": 0.28, "marionette": 0.15, "perioral": 0.2, "chin": 0.1, "neck": 0.16}
-WIDTH_PX = {"forehead": (0.9, 1.5), "glabella": (0.8, 1.2), "crows_feet": (0.6, 0.95), "under_eye": (0.6, 0.9),
-            "bunny": (0.6, 0.9), "nasolabial": (1.8, 2.8), "marionette": (1.1, 1.6), "perioral": (0.55, 0.8),
-            "chin": (0.8, 1.1), "neck": (1.0, 1.6)}
+BASE_DEPTH_MM = {
+    "forehead": 0.30,
+    "glabella": 0.45,
+    "crows_feet": 0.15,
+    "under_eye": 0.12,
+    "bunny": 0.22,
+    "nasolabial": 0.28,
+    "marionette": 0.15,
+    "perioral": 0.2,
+    "chin": 0.1,
+    "neck": 0.16,
+}
+WIDTH_PX = {
+    "forehead": (0.9, 1.5),
+    "glabella": (0.8, 1.2),
+    "crows_feet": (0.6, 0.95),
+    "under_eye": (0.6, 0.9),
+    "bunny": (0.6, 0.9),
+    "nasolabial": (1.8, 2.8),
+    "marionette": (1.1, 1.6),
+    "perioral": (0.55, 0.8),
+    "chin": (0.8, 1.1),
+    "neck": (1.0, 1.6),
+}
 
 
 def kind(family: str) -> str:
@@ -91,8 +171,11 @@ def _line(rng, pts, family, depth_scale=1.0, power=0.6, wiggle=0.0):
     n = len(pts)
     lo, hi = WIDTH_PX[kind(family)]
     width = np.full(n, rng.uniform(lo, hi), np.float32) * (0.8 + 0.4 * taper(n, 1.0))
-    depth = taper(n, power) * depth_scale * (0.75 + 0.25 * np.cos(np.linspace(0, rng.uniform(2, 7), n)
-                                                                  + rng.uniform(0, 6.3)))
+    depth = (
+        taper(n, power)
+        * depth_scale
+        * (0.75 + 0.25 * np.cos(np.linspace(0, rng.uniform(2, 7), n) + rng.uniform(0, 6.3)))
+    )
     return Furrow(pts, depth.astype(np.float32), width)
 
 
@@ -122,8 +205,16 @@ def family_furrows(rng: np.random.Generator, a: UVAnatomy, family: str) -> list[
                 pieces = [slice(0, cut), slice(cut + 2, 20)]
             for p in pieces:
                 if p.stop - p.start >= 3:
-                    out.append(_line(rng, np.stack([uu[p], vv[p]], 1), family, rng.uniform(0.7, 1.2), 0.35,
-                                     wiggle=rng.uniform(0, 0.003)))
+                    out.append(
+                        _line(
+                            rng,
+                            np.stack([uu[p], vv[p]], 1),
+                            family,
+                            rng.uniform(0.7, 1.2),
+                            0.35,
+                            wiggle=rng.uniform(0, 0.003),
+                        )
+                    )
             if rng.random() < 0.25:  # a branch
                 b0 = np.array([rng.uniform(*sorted(half)), v])
                 b1 = b0 + [rng.uniform(-0.03, 0.03), rng.uniform(0.006, 0.012) * rng.choice([-1, 1])]
@@ -137,8 +228,12 @@ def family_furrows(rng: np.random.Generator, a: UVAnatomy, family: str) -> list[
         for off in offsets:
             x_top = 0.5 + off * rng.uniform(1.1, 1.4)
             x_bot = 0.5 + off * rng.uniform(0.7, 0.95)
-            pts = bezier((x_top, top), ((x_top + x_bot) / 2 + rng.uniform(-0.004, 0.004), (top + bottom) / 2),
-                         (x_bot, bottom), 12)
+            pts = bezier(
+                (x_top, top),
+                ((x_top + x_bot) / 2 + rng.uniform(-0.004, 0.004), (top + bottom) / 2),
+                (x_bot, bottom),
+                12,
+            )
             out.append(_line(rng, pts, family, rng.uniform(0.7, 1.2), 0.5))
         for lat_side in (-1.0, 1.0):  # corrugator lines: oblique furrows above the inner brows
             for _ in range(rng.integers(1, 3)):
@@ -223,8 +318,9 @@ def family_furrows(rng: np.random.Generator, a: UVAnatomy, family: str) -> list[
     elif k == "chin":
         v = L[57, 1] - rng.uniform(0.015, 0.028)  # the mentolabial sulcus
         w = rng.uniform(0.025, 0.045)
-        out.append(_line(rng, bezier((0.5 - w, v + 0.004), (0.5, v - 0.006), (0.5 + w, v + 0.004), 12), family,
-                         0.8, 0.5))
+        out.append(
+            _line(rng, bezier((0.5 - w, v + 0.004), (0.5, v - 0.006), (0.5 + w, v + 0.004), 12), family, 0.8, 0.5)
+        )
     return out
 
 

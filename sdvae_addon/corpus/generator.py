@@ -112,9 +112,19 @@ class DetailGenerator:
         pore += self._structures(rng)
         moles = self._moles(rng)
         guide = self._guide(rng, pore, moles)
-        return Identity(index, int(seed), drawn_age if age is None else float(age), np.stack(layers),
-                        np.asarray(gains, np.float32), np.asarray(persist, np.float32), static, onsets,
-                        pore.astype(np.float32), moles, guide)
+        return Identity(
+            index,
+            int(seed),
+            drawn_age if age is None else float(age),
+            np.stack(layers),
+            np.asarray(gains, np.float32),
+            np.asarray(persist, np.float32),
+            static,
+            onsets,
+            pore.astype(np.float32),
+            moles,
+            guide,
+        )
 
     def _static_lines(self, rng) -> tuple[np.ndarray, np.ndarray]:
         """Static wrinkles in onset-age groups: group 0 is skin's microrelief (present from youth, deepening with
@@ -134,8 +144,11 @@ class DetailGenerator:
                 n = 6
                 pts = c + np.linspace(-1, 1, n)[:, None] * d
                 depth = np.sin(np.linspace(0, np.pi, n)) ** 0.5 * rng.uniform(0.03, 0.09)
-                furrows.append(Furrow(pts.astype(np.float32), depth.astype(np.float32),
-                                      np.full(n, rng.uniform(0.55, 0.8), np.float32)))
+                furrows.append(
+                    Furrow(
+                        pts.astype(np.float32), depth.astype(np.float32), np.full(n, rng.uniform(0.55, 0.8), np.float32)
+                    )
+                )
             relief = oriented_noise(rng, self._langer + rng.normal(0, 0.15), rng.uniform(1.6, 2.6), 0.6)
             groups.append(draw_furrows(self.size, furrows) + relief * rng.uniform(0.03, 0.04))
         onsets[0] = min(onsets[0], 16.0)
@@ -146,8 +159,11 @@ class DetailGenerator:
         u, v = self.anatomy.uv_grid()
         L = self.anatomy.landmarks_uv
         dens = np.full(u.shape, 0.10, np.float32)
-        for c, r, extra in ((L[30], 0.04, 0.25), (0.5 * (L[31] + L[2]), 0.06, 0.14),
-                            (0.5 * (L[35] + L[14]), 0.06, 0.14)):
+        for c, r, extra in (
+            (L[30], 0.04, 0.25),
+            (0.5 * (L[31] + L[2]), 0.06, 0.14),
+            (0.5 * (L[35] + L[14]), 0.06, 0.14),
+        ):
             dens += extra * np.exp(-((u - c[0]) ** 2 + (v - c[1]) ** 2) / (2 * r**2))
         return dens
 
@@ -195,8 +211,9 @@ class DetailGenerator:
         L = self.anatomy.landmarks_uv
         out = np.zeros(u.shape, np.float32)
         for brow in (L[17:22], L[22:27]):
-            pts = np.concatenate([fam.bezier(brow[i], 0.5 * (brow[i] + brow[i + 1]), brow[i + 1], 6)
-                                  for i in range(4)]) + [0, -0.006]
+            pts = np.concatenate(
+                [fam.bezier(brow[i], 0.5 * (brow[i] + brow[i + 1]), brow[i + 1], 6) for i in range(4)]
+            ) + [0, -0.006]
             d2 = np.min([(u - p[0]) ** 2 + (v - p[1]) ** 2 for p in pts], axis=0)
             out = np.maximum(out, np.exp(-d2 / (2 * 0.009**2)))
         return out
@@ -208,15 +225,26 @@ class DetailGenerator:
         furrows = []
         for outer, inner, top in ((36, 39, (37, 38)), (45, 42, (44, 43))):
             lid = L[list(top)].mean(0) + [0, rng.uniform(0.008, 0.014)]
-            furrows.append(Furrow(fam.bezier(L[inner] + [0, 0.004], lid, L[outer] + [0, 0.004], 12),
-                                  0.16 * fam.taper(12, 0.5) * rng.uniform(0.6, 1.4), np.full(12, 0.9, np.float32)))
+            furrows.append(
+                Furrow(
+                    fam.bezier(L[inner] + [0, 0.004], lid, L[outer] + [0, 0.004], 12),
+                    0.16 * fam.taper(12, 0.5) * rng.uniform(0.6, 1.4),
+                    np.full(12, 0.9, np.float32),
+                )
+            )
         lip = L[48:55]
-        furrows.append(Furrow(lip + [0, 0.004], 0.12 * fam.taper(7, 0.3) * rng.uniform(0.5, 1.5),
-                              np.full(7, 0.9, np.float32)))
+        furrows.append(
+            Furrow(lip + [0, 0.004], 0.12 * fam.taper(7, 0.3) * rng.uniform(0.5, 1.5), np.full(7, 0.9, np.float32))
+        )
         for wing, lat in ((31, -1), (35, 1)):
             c = L[wing]
-            furrows.append(Furrow(fam.bezier(c + [0, 0.02], c + [lat * 0.012, 0.006], c + [lat * 0.004, -0.006], 8),
-                                  0.18 * fam.taper(8, 0.4) * rng.uniform(0.6, 1.4), np.full(8, 1.1, np.float32)))
+            furrows.append(
+                Furrow(
+                    fam.bezier(c + [0, 0.02], c + [lat * 0.012, 0.006], c + [lat * 0.004, -0.006], 8),
+                    0.18 * fam.taper(8, 0.4) * rng.uniform(0.6, 1.4),
+                    np.full(8, 1.1, np.float32),
+                )
+            )
         return draw_furrows(self.size, furrows)
 
     def _moles(self, rng) -> np.ndarray:
@@ -250,8 +278,9 @@ class DetailGenerator:
         """(H, W) mm before scaling and high-pass: static lines (onset groups), pores, texture and moles."""
         af = age_factor(age)
         ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * af)
-        return (np.tensordot(ramps.astype(np.float32), ident.static, axes=1) + ident.pores * (1.0 + 0.3 * af)
-                + ident.moles)
+        return (
+            np.tensordot(ramps.astype(np.float32), ident.static, axes=1) + ident.pores * (1.0 + 0.3 * af) + ident.moles
+        )
 
     def render(self, ident: Identity, code, age: float | None = None, high_pass: bool = True) -> np.ndarray:
         """(H, W) float32 mm: the identity's detail at an expression code (E,) and age (default: its own)."""
@@ -269,8 +298,9 @@ class DetailGenerator:
             m = highpass(m, self.anatomy.face_mask)
         return (m * self.anatomy.face_mask).astype(np.float32)
 
-    def misalign(self, ident: Identity, key: int, amplitude_px: float,
-                 *images: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    def misalign(
+        self, ident: Identity, key: int, amplitude_px: float, *images: np.ndarray
+    ) -> tuple[list[np.ndarray], np.ndarray]:
         """The images warped by one smooth field (a per-expression UV misregistration, `key` seeds it): image(x)
         becomes image(x + flow(x)). Returns the warped images and the flow (H, W, 2) in texels."""
         from .preprocess import warp

@@ -52,8 +52,11 @@ def dis_flow(reference_u8: np.ndarray, moving_u8: np.ndarray, preset: str = "med
     """(H, W, 2) DIS optical flow such that reference(x) ≈ moving(x + flow(x))."""
     import cv2
 
-    presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-               "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+    presets = {
+        "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+        "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+        "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+    }
     if preset not in presets:
         raise ShapeError(f"unknown DIS preset {preset!r}: use {', '.join(presets)}")
     dis = cv2.DISOpticalFlow_create(presets[preset])
@@ -72,8 +75,13 @@ def warp(image: np.ndarray, flow: np.ndarray, cubic: bool = True) -> np.ndarray:
     import cv2
 
     xx, yy = _grid(*image.shape)
-    return cv2.remap(np.ascontiguousarray(image, np.float32), xx + flow[..., 0], yy + flow[..., 1],
-                     cv2.INTER_CUBIC if cubic else cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return cv2.remap(
+        np.ascontiguousarray(image, np.float32),
+        xx + flow[..., 0],
+        yy + flow[..., 1],
+        cv2.INTER_CUBIC if cubic else cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )
 
 
 def warp_flow(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
@@ -81,8 +89,13 @@ def warp_flow(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
     return np.stack([warp(field[..., 0], flow, cubic=False), warp(field[..., 1], flow, cubic=False)], -1)
 
 
-def align_to_reference(maps: list[np.ndarray], guides: list[np.ndarray], reference_guide: np.ndarray,
-                       mask: np.ndarray | None = None, preset: str = "medium") -> Alignment:
+def align_to_reference(
+    maps: list[np.ndarray],
+    guides: list[np.ndarray],
+    reference_guide: np.ndarray,
+    mask: np.ndarray | None = None,
+    preset: str = "medium",
+) -> Alignment:
     """Warp each map onto the reference using the flow between its guide and the reference guide.
 
     Args:

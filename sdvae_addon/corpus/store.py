@@ -87,8 +87,10 @@ def _read_json(path: Path) -> dict:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise InputFileError(f"{path} is not a detail-corpus manifest (format {FORMAT!r} expected): {_FIX}")
     if int(data.get("format_version", 0)) > FORMAT_VERSION:
-        raise InputFileError(f"{path} has corpus format version {data['format_version']}, this version reads "
-                             f"up to {FORMAT_VERSION}: update the add-on or regenerate the corpus")
+        raise InputFileError(
+            f"{path} has corpus format version {data['format_version']}, this version reads "
+            f"up to {FORMAT_VERSION}: update the add-on or regenerate the corpus"
+        )
     return data
 
 
@@ -138,8 +140,10 @@ def _check_shard(folder: Path, name: str, size: int, num_codes: int, count: int 
     n = shape[0]
     bad = [k for k in INDEX_FIELDS if len(index[k]) != n]
     if bad or index["code"].ndim != 2 or index["code"].shape[1] != num_codes:
-        raise InputFileError(f"corpus shard index {folder / name}.npz does not match its {n} maps of {num_codes} "
-                             f"code coefficients (arrays {bad or ['code']}): {_FIX}")
+        raise InputFileError(
+            f"corpus shard index {folder / name}.npz does not match its {n} maps of {num_codes} "
+            f"code coefficients (arrays {bad or ['code']}): {_FIX}"
+        )
     return index
 
 
@@ -174,19 +178,40 @@ class CorpusWriter:
     shard layout, and so the bytes, those of an uninterrupted run.
     """
 
-    def __init__(self, out_dir, size: int, expression_names, code_names, meta: dict, maps_per_shard: int = 500,
-                 test_fraction: float = 0.1, split_seed: int = 0):
+    def __init__(
+        self,
+        out_dir,
+        size: int,
+        expression_names,
+        code_names,
+        meta: dict,
+        maps_per_shard: int = 500,
+        test_fraction: float = 0.1,
+        split_seed: int = 0,
+    ):
         self._setup(out_dir, size, expression_names, code_names, meta, maps_per_shard, test_fraction, split_seed)
         shards = self.out_dir / SHARD_DIR
-        if (self.out_dir / MANIFEST).exists() or (shards.is_dir() and any(_SHARD_RE.match(p.name)
-                                                                         for p in shards.iterdir())):
-            raise InputFileError(f"{self.out_dir} already holds a corpus (complete or interrupted): resume it with "
-                                 "CorpusWriter.open and the same settings, or write to a new folder")
+        if (self.out_dir / MANIFEST).exists() or (
+            shards.is_dir() and any(_SHARD_RE.match(p.name) for p in shards.iterdir())
+        ):
+            raise InputFileError(
+                f"{self.out_dir} already holds a corpus (complete or interrupted): resume it with "
+                "CorpusWriter.open and the same settings, or write to a new folder"
+            )
         self._write_manifest(complete=False)
 
     @classmethod
-    def open(cls, out_dir, size: int, expression_names, code_names, meta: dict, maps_per_shard: int = 500,
-             test_fraction: float = 0.1, split_seed: int = 0) -> ResumedWriter:
+    def open(
+        cls,
+        out_dir,
+        size: int,
+        expression_names,
+        code_names,
+        meta: dict,
+        maps_per_shard: int = 500,
+        test_fraction: float = 0.1,
+        split_seed: int = 0,
+    ) -> ResumedWriter:
         """A writer that resumes the run in out_dir (or starts one), and the identities it already stores."""
         w = cls.__new__(cls)
         w._setup(out_dir, size, expression_names, code_names, meta, maps_per_shard, test_fraction, split_seed)
@@ -223,9 +248,14 @@ class CorpusWriter:
         self._manifest_complete_on_disk = False
 
     def _settings(self) -> dict:
-        return {"size": self.size, "expression_names": list(self.expression_names),
-                "code_names": list(self.code_names), "meta": self.meta, "maps_per_shard": self.maps_per_shard,
-                "split": {"test_fraction": self.test_fraction, "seed": self.split_seed}}
+        return {
+            "size": self.size,
+            "expression_names": list(self.expression_names),
+            "code_names": list(self.code_names),
+            "meta": self.meta,
+            "maps_per_shard": self.maps_per_shard,
+            "split": {"test_fraction": self.test_fraction, "seed": self.split_seed},
+        }
 
     def _check_settings(self, existing: dict) -> None:
         mine, theirs = self._settings(), dict(existing)
@@ -234,13 +264,18 @@ class CorpusWriter:
         for key, value in mine.items():
             if key == "meta":
                 old = theirs.get("meta") or {}
-                diffs += [f"meta[{k!r}] {old.get(k)!r} != {value.get(k)!r}" for k in sorted(set(old) | set(value))
-                          if old.get(k) != value.get(k)]
+                diffs += [
+                    f"meta[{k!r}] {old.get(k)!r} != {value.get(k)!r}"
+                    for k in sorted(set(old) | set(value))
+                    if old.get(k) != value.get(k)
+                ]
             elif theirs.get(key) != value:
                 diffs.append(f"{key} {theirs.get(key)!r} != {value!r}")
         if diffs:
-            raise InputFileError(f"cannot resume the corpus in {self.out_dir}: its settings differ from this run's "
-                                 f"(stored != requested: {'; '.join(diffs)}); use the same settings, or a new folder")
+            raise InputFileError(
+                f"cannot resume the corpus in {self.out_dir}: its settings differ from this run's "
+                f"(stored != requested: {'; '.join(diffs)}); use the same settings, or a new folder"
+            )
 
     def _remove_partial_files(self) -> None:
         """Temporary files of writes cut short: never valid data."""
@@ -261,8 +296,9 @@ class CorpusWriter:
         m = len(found["npz"])
         if found["npz"] != set(range(m)):
             gap = min(set(range(m)) - found["npz"])
-            raise InputFileError(f"corpus shard index {folder / shard_name(gap)}.npz is missing while later shards "
-                                 f"exist: {_FIX}")
+            raise InputFileError(
+                f"corpus shard index {folder / shard_name(gap)}.npz is missing while later shards exist: {_FIX}"
+            )
         for k in sorted(found["npy"] - found["npz"]):  # maps written, index not: a shard cut short
             log.info("removing the unfinished shard %s", folder / f"{shard_name(k)}.npy")
             (folder / f"{shard_name(k)}.npy").unlink()
@@ -273,9 +309,11 @@ class CorpusWriter:
             expr = index["expression"]
             bad_expr = expr[(expr < 0) | (expr >= len(self.expression_names))]
             if seen & set(ids) or len(bad_expr):
-                raise InputFileError(f"corpus shard {folder / shard_name(k)} repeats the identities "
-                                     f"{sorted(seen & set(ids))} or has expression indices {bad_expr[:5].tolist()} "
-                                     f"outside the {len(self.expression_names)} expression names: {_FIX}")
+                raise InputFileError(
+                    f"corpus shard {folder / shard_name(k)} repeats the identities "
+                    f"{sorted(seen & set(ids))} or has expression indices {bad_expr[:5].tolist()} "
+                    f"outside the {len(self.expression_names)} expression names: {_FIX}"
+                )
             seen |= set(ids)
             self._identities += ids
             self._shards.append((shard_name(k), len(index["identity"])))
@@ -295,12 +333,15 @@ class CorpusWriter:
             raise ValueError(f"the corpus writer for {self.out_dir} is closed")
         identity = int(identity)
         if identity in self._buffered_ids or identity in self._identities:
-            raise ValueError(f"identity {identity} is already in {self.out_dir}: skip the identities "
-                             "CorpusWriter.open reports")
+            raise ValueError(
+                f"identity {identity} is already in {self.out_dir}: skip the identities CorpusWriter.open reports"
+            )
         maps = np.asarray(maps)
         if maps.ndim != 3 or maps.shape[1:] != (self.size, self.size) or maps.shape[0] < 1:
-            raise ShapeError(f"identity {identity}: maps have shape {maps.shape}, expected (K, {self.size}, "
-                             f"{self.size}) with K >= 1: render at the corpus size or start a new corpus")
+            raise ShapeError(
+                f"identity {identity}: maps have shape {maps.shape}, expected (K, {self.size}, "
+                f"{self.size}) with K >= 1: render at the corpus size or start a new corpus"
+            )
         k = maps.shape[0]
         try:
             index = {
@@ -311,18 +352,24 @@ class CorpusWriter:
                 "seed": np.broadcast_to(np.asarray(seeds, np.int64), (k,)).copy(),
             }
         except ValueError as e:
-            raise ShapeError(f"identity {identity}: ages, expressions, codes or seeds do not fit {k} maps with codes "
-                             f"of E = {len(self.code_names)} ({e}); give one value per map, codes as (K, E)") from e
+            raise ShapeError(
+                f"identity {identity}: ages, expressions, codes or seeds do not fit {k} maps with codes "
+                f"of E = {len(self.code_names)} ({e}); give one value per map, codes as (K, E)"
+            ) from e
         expr = index["expression"]
         if ((expr < 0) | (expr >= len(self.expression_names))).any():
-            raise ShapeError(f"identity {identity}: expression indices {expr.tolist()} outside [0, "
-                             f"{len(self.expression_names)}) of the corpus's expression names")
+            raise ShapeError(
+                f"identity {identity}: expression indices {expr.tolist()} outside [0, "
+                f"{len(self.expression_names)}) of the corpus's expression names"
+            )
         with np.errstate(over="ignore"):  # overflow becomes inf, reported just below
             maps16 = maps.astype(np.float16)
         for name, a in (("maps", maps16), ("ages", index["age"]), ("codes", index["code"])):
             if not np.isfinite(a).all():
-                raise ShapeError(f"identity {identity}: {name} hold {int((~np.isfinite(a)).sum())} NaN or infinite "
-                                 "values (maps must stay within float16's +-65504 mm); fix the generator settings")
+                raise ShapeError(
+                    f"identity {identity}: {name} hold {int((~np.isfinite(a)).sum())} NaN or infinite "
+                    "values (maps must stay within float16's +-65504 mm); fix the generator settings"
+                )
         self._buffer.append((maps16, index))
         self._buffered_ids.add(identity)
         if sum(len(b[0]) for b in self._buffer) >= self.maps_per_shard:
@@ -347,8 +394,14 @@ class CorpusWriter:
         log.debug("wrote %s: %d maps", folder / name, len(maps))
 
     def _write_manifest(self, complete: bool) -> None:
-        data = {"format": FORMAT, "format_version": FORMAT_VERSION, "complete": complete, "unit": "mm",
-                "dtype": "float16", **self._settings()}
+        data = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "complete": complete,
+            "unit": "mm",
+            "dtype": "float16",
+            **self._settings(),
+        }
         data["count"] = sum(n for _, n in self._shards)
         data["num_identities"] = len(self._identities)
         data["shards"] = [{"name": n, "count": c} for n, c in self._shards]
@@ -386,12 +439,16 @@ class Corpus:
         self.path = root
         manifest = root / MANIFEST
         if not manifest.is_file():
-            raise InputFileError(f"no corpus manifest at {manifest}: generate a corpus there, or resume an "
-                                 "interrupted run with CorpusWriter.open")
+            raise InputFileError(
+                f"no corpus manifest at {manifest}: generate a corpus there, or resume an "
+                "interrupted run with CorpusWriter.open"
+            )
         m = _read_json(manifest)
         if not m.get("complete"):
-            raise InputFileError(f"the corpus in {root} is not complete ({manifest} says complete: false): resume "
-                                 "its generation with the same settings, or regenerate it")
+            raise InputFileError(
+                f"the corpus in {root} is not complete ({manifest} says complete: false): resume "
+                "its generation with the same settings, or regenerate it"
+            )
         try:
             self.size = int(m["size"])
             self.expression_names = tuple(m["expression_names"])
@@ -407,15 +464,18 @@ class Corpus:
         folder = root / SHARD_DIR
         parts = [_check_shard(folder, name, self.size, len(self.code_names), n) for name, n in shards]
         if sum(n for _, n in shards) != count:
-            raise InputFileError(f"corpus manifest {manifest} counts {count} maps, its shards hold "
-                                 f"{sum(n for _, n in shards)}: {_FIX}")
+            raise InputFileError(
+                f"corpus manifest {manifest} counts {count} maps, its shards hold {sum(n for _, n in shards)}: {_FIX}"
+            )
         for key in INDEX_FIELDS:  # identity, expression, seed (N,) int64; age (N,) float32 years; code (N, E) float32
             setattr(self, key, np.concatenate([p[key] for p in parts]))
         self.train_identities, self.test_identities = train_ids, test_ids
         missing = np.setdiff1d(self.identity, np.concatenate([train_ids, test_ids]))
         if len(missing):
-            raise InputFileError(f"corpus manifest {manifest} splits neither into train nor test the identities "
-                                 f"{missing[:5].tolist()}: {_FIX}")
+            raise InputFileError(
+                f"corpus manifest {manifest} splits neither into train nor test the identities "
+                f"{missing[:5].tolist()}: {_FIX}"
+            )
         self.split = np.where(np.isin(self.identity, test_ids), "test", "train")
         self._shard_names = [name for name, _ in shards]
         self._shard_of = np.repeat(np.arange(len(shards)), [n for _, n in shards])

@@ -37,8 +37,14 @@ class SynthConfig:
     face_model: str | None = None  # ICT-FaceKit path (None: the default search order)
 
     def meta(self) -> dict:
-        return {"generator": "sdvae synthetic v1", "sdvae": version(), "seed": self.seed,
-                "misalign_px": self.misalign_px, "align": self.align, "identities": self.identities}
+        return {
+            "generator": "sdvae synthetic v1",
+            "sdvae": version(),
+            "seed": self.seed,
+            "misalign_px": self.misalign_px,
+            "align": self.align,
+            "identities": self.identities,
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,8 +104,9 @@ def make_identity(index: int, seed: int, misalign_px: float, align: bool) -> dic
             sample = range(0, len(flows), EPE_EVERY)
             truth = {k: inverse_flow(flows[k]) for k in sample}
             epe_before = float(np.mean([np.linalg.norm(truth[k], axis=-1)[mask].mean() for k in sample]))
-            epe_after = float(np.mean([np.linalg.norm(result.flows[k] - truth[k], axis=-1)[mask].mean()
-                                       for k in sample]))
+            epe_after = float(
+                np.mean([np.linalg.norm(result.flows[k] - truth[k], axis=-1)[mask].mean() for k in sample])
+            )
             # A real capture is sharp where it is misregistered, and alignment resamples it once. Our misregistered
             # map is itself a resampling, so take the aligned map from the clean one through the composite warp
             # (misregistration then alignment): one resampling, as in the real pipeline, with its residual error.
@@ -108,12 +115,20 @@ def make_identity(index: int, seed: int, misalign_px: float, align: bool) -> dic
                 warped[k] = warp(maps[k + 1], composite)
         maps[1:] = np.stack(warped) * gen.anatomy.face_mask
     n = len(table)
-    return {"identity": index, "maps": maps.astype(np.float32), "ages": np.full(n, ident.age, np.float32),
-            "expressions": np.arange(n), "codes": table, "seeds": np.full(n, seed), "epe": (epe_before, epe_after)}
+    return {
+        "identity": index,
+        "maps": maps.astype(np.float32),
+        "ages": np.full(n, ident.age, np.float32),
+        "expressions": np.arange(n),
+        "codes": table,
+        "seeds": np.full(n, seed),
+        "epe": (epe_before, epe_after),
+    }
 
 
-def synthesize(out: str | os.PathLike, config: SynthConfig,
-               progress: Callable[[int, int], None] | None = None) -> SynthReport:
+def synthesize(
+    out: str | os.PathLike, config: SynthConfig, progress: Callable[[int, int], None] | None = None
+) -> SynthReport:
     """Generate (or resume) the corpus in `out`."""
     from ..facemodel.ict import load_ict
     from .store import CorpusWriter
@@ -123,8 +138,15 @@ def synthesize(out: str | os.PathLike, config: SynthConfig,
     if config.size < 32:
         raise ShapeError(f"--size must be at least 32, got {config.size}")
     model = load_ict(config.face_model)  # fails early, with the message that says how to get it
-    writer, stored = CorpusWriter.open(out, config.size, EXPRESSION_NAMES, model.expression_names, config.meta(),
-                                       maps_per_shard=config.maps_per_shard, split_seed=config.seed)
+    writer, stored = CorpusWriter.open(
+        out,
+        config.size,
+        EXPRESSION_NAMES,
+        model.expression_names,
+        config.meta(),
+        maps_per_shard=config.maps_per_shard,
+        split_seed=config.seed,
+    )
     todo = [i for i in range(config.identities) if i not in stored]
     t0 = time.perf_counter()
     epes = []
@@ -152,8 +174,16 @@ def synthesize(out: str | os.PathLike, config: SynthConfig,
     n_maps = len(todo) * len(EXPRESSION_NAMES)
     before = [e[0] for e in epes if e[0] is not None]
     after = [e[1] for e in epes if e[1] is not None]
-    return SynthReport(Path(path), config.identities, len(todo), n_maps, dt, n_maps / dt if dt > 0 else 0.0,
-                       float(np.mean(before)) if before else None, float(np.mean(after)) if after else None)
+    return SynthReport(
+        Path(path),
+        config.identities,
+        len(todo),
+        n_maps,
+        dt,
+        n_maps / dt if dt > 0 else 0.0,
+        float(np.mean(before)) if before else None,
+        float(np.mean(after)) if after else None,
+    )
 
 
 def _star_make_identity(a):
@@ -161,6 +191,7 @@ def _star_make_identity(a):
 
 
 def _store(writer, item: dict, epes: list) -> None:
-    writer.write_identity(item["identity"], item["maps"], item["ages"], item["expressions"], item["codes"],
-                          item["seeds"])
+    writer.write_identity(
+        item["identity"], item["maps"], item["ages"], item["expressions"], item["codes"], item["seeds"]
+    )
     epes.append(item["epe"])

@@ -20,8 +20,7 @@ class Furrow:
 def bezier(p0, p1, p2, n: int = 16) -> np.ndarray:
     """(n, 2) points of the quadratic Bezier curve p0 -> p2 pulled towards p1."""
     t = np.linspace(0.0, 1.0, n)[:, None]
-    return ((1 - t) ** 2 * np.asarray(p0) + 2 * (1 - t) * t * np.asarray(p1) + t**2 * np.asarray(p2)).astype(
-        np.float32)
+    return ((1 - t) ** 2 * np.asarray(p0) + 2 * (1 - t) * t * np.asarray(p1) + t**2 * np.asarray(p2)).astype(np.float32)
 
 
 def taper(n: int, power: float = 0.6) -> np.ndarray:
@@ -103,8 +102,9 @@ def smooth_warp(rng: np.random.Generator, size: int, amplitude_px: float, waves:
     return flow * (amplitude_px / max(float(np.sqrt((flow**2).sum(-1)).mean()), 1e-6))
 
 
-def oriented_noise(rng: np.random.Generator, theta: np.ndarray, length_px: float, width_px: float,
-                   orientations: int = 8) -> np.ndarray:
+def oriented_noise(
+    rng: np.random.Generator, theta: np.ndarray, length_px: float, width_px: float, orientations: int = 8
+) -> np.ndarray:
     """(H, W) unit-variance noise made of short line segments running along the local angle `theta` (radians,
     in the map's (column, row) frame): the fine lines of skin's microrelief, following the face's Langer lines."""
     import cv2

@@ -225,8 +225,15 @@ class Composed:
     topology: FaceTopology  # the mesh the vertices belong to
 
 
-def compose_detail(vertices_cm, topology: FaceTopology, map_mm, weights=None, strength: float = 1.0,
-                   subdivision=None, extension: str = "CLIP") -> Composed:
+def compose_detail(
+    vertices_cm,
+    topology: FaceTopology,
+    map_mm,
+    weights=None,
+    strength: float = 1.0,
+    subdivision=None,
+    extension: str = "CLIP",
+) -> Composed:
     """Eq. 3: the face surface displaced along its normals by a detail map in mm.
 
     Args:

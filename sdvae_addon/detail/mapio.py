@@ -133,9 +133,7 @@ def write_exr(path: str | os.PathLike, map_mm, channels: Literal["Y", "RGBA"] = 
     return path
 
 
-def write_png16(
-    path: str | os.PathLike, map_mm, scale_mm: float = FACESCAPE_SCALE_MM, sidecar: bool = True
-) -> int:
+def write_png16(path: str | os.PathLike, map_mm, scale_mm: float = FACESCAPE_SCALE_MM, sidecar: bool = True) -> int:
     """Write a (H, W) mm map (row 0 = v = 0) as a FaceScape 16-bit greyscale PNG, atomically.
 
     Values beyond [-scale_mm, +scale_mm * 32767/32768] are clipped. With `sidecar`, `<path>.json` records the

@@ -69,8 +69,12 @@ def download(url: str, dest: Path, progress: Progress | None = None, timeout_s: 
         ) from None
 
 
-def fetch_ict_facekit(from_file: str | os.PathLike | None = None, url: str = ICT_FACEKIT_URL,
-                      progress: Progress | None = None, force: bool = False) -> Path:
+def fetch_ict_facekit(
+    from_file: str | os.PathLike | None = None,
+    url: str = ICT_FACEKIT_URL,
+    progress: Progress | None = None,
+    force: bool = False,
+) -> Path:
     """Install a verified FaceXModel folder into the user cache and return its path."""
     target = installed_dir()
     if target.is_dir() and not force and not verify_facexmodel(target):
@@ -86,18 +90,23 @@ def fetch_ict_facekit(from_file: str | os.PathLike | None = None, url: str = ICT
         else:
             archive = Path(from_file).expanduser()
             if not archive.is_file():
-                raise AssetError(f"{archive}: file not found (expected the ICT-FaceKit repository archive or an "
-                                 "archive of its FaceXModel folder)")
+                raise AssetError(
+                    f"{archive}: file not found (expected the ICT-FaceKit repository archive or an "
+                    "archive of its FaceXModel folder)"
+                )
         extract_archive(archive, work / "x", members_under="FaceXModel")
         folder = find_facexmodel(work / "x")
         if folder is None:
-            raise AssetError(f"{archive} holds no FaceXModel folder: is it the ICT-FaceKit archive at commit "
-                             f"{ICT_FACEKIT_COMMIT}?")
+            raise AssetError(
+                f"{archive} holds no FaceXModel folder: is it the ICT-FaceKit archive at commit {ICT_FACEKIT_COMMIT}?"
+            )
         bad = verify_facexmodel(folder)
         if bad:
-            raise AssetError(f"{archive}: {len(bad)} of {len(ICT_FACEKIT_SHA256)} files fail verification against "
-                             f"commit {ICT_FACEKIT_COMMIT} (e.g. {', '.join(bad[:3])}); the archive is damaged or "
-                             "from another version: download it again")
+            raise AssetError(
+                f"{archive}: {len(bad)} of {len(ICT_FACEKIT_SHA256)} files fail verification against "
+                f"commit {ICT_FACEKIT_COMMIT} (e.g. {', '.join(bad[:3])}); the archive is damaged or "
+                "from another version: download it again"
+            )
         old = target.with_name(target.name + ".old")
         shutil.rmtree(old, ignore_errors=True)
         if target.exists():

@@ -110,8 +110,9 @@ def _folder_of(path: Path) -> Path:
     if path.is_dir():
         inner = find_facexmodel(path)
         if inner is None:
-            raise AssetError(f"{path} is not an ICT-FaceKit FaceXModel folder (no generic_neutral_mesh.obj inside): "
-                             f"{HOW_TO_GET}")
+            raise AssetError(
+                f"{path} is not an ICT-FaceKit FaceXModel folder (no generic_neutral_mesh.obj inside): {HOW_TO_GET}"
+            )
         return inner
     return unpack_archive(path)
 
@@ -136,8 +137,10 @@ def unpack_archive(archive: Path) -> Path:
     try:
         extract_archive(archive, tmp)
         if find_facexmodel(tmp) is None:
-            raise AssetError(f"{archive} holds no FaceXModel folder (no generic_neutral_mesh.obj): is it the "
-                             f"ICT-FaceKit archive? {HOW_TO_GET}")
+            raise AssetError(
+                f"{archive} holds no FaceXModel folder (no generic_neutral_mesh.obj): is it the "
+                f"ICT-FaceKit archive? {HOW_TO_GET}"
+            )
         shutil.rmtree(dest, ignore_errors=True)
         os.replace(tmp, dest)
     finally:
@@ -163,8 +166,9 @@ def extract_archive(archive: Path, dest: Path, members_under: str | None = None)
     except (tarfile.TarError, zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
         if isinstance(e, FileNotFoundError):
             raise AssetError(f"{archive}: archive not found") from None
-        raise AssetError(f"{archive} is corrupt or not an archive ({type(e).__name__}: {e}); download it again, "
-                         f"or {HOW_TO_GET}") from None
+        raise AssetError(
+            f"{archive} is corrupt or not an archive ({type(e).__name__}: {e}); download it again, or {HOW_TO_GET}"
+        ) from None
 
 
 def _sha256_file(path: Path) -> str:
@@ -185,8 +189,9 @@ def _model_files(folder: Path) -> tuple[list[str], list[str]]:
         meta = json.loads(idx_path.read_text())
         expressions = [str(e) for e in meta["expressions"]]
     except FileNotFoundError:
-        raise AssetError(f"{folder}: vertex_indices.json is missing; the FaceXModel folder is incomplete: "
-                         f"{HOW_TO_GET}") from None
+        raise AssetError(
+            f"{folder}: vertex_indices.json is missing; the FaceXModel folder is incomplete: {HOW_TO_GET}"
+        ) from None
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise InputFileError(f"{idx_path}: cannot read the expression list ({e}); the file is damaged") from None
     identities = sorted(p.name for p in folder.glob("identity[0-9][0-9][0-9].obj"))
@@ -235,8 +240,11 @@ def _load_folder(folder: Path) -> LinearFaceModel:
         model = _parse_folder(folder, expressions, identities)
         unverified = [n for n in names if ICT_FACEKIT_SHA256.get(n) not in (None, sums[n])]
         if unverified:
-            log.warning("%d ICT-FaceKit files differ from the pinned upstream release (e.g. %s); loading them anyway",
-                        len(unverified), unverified[0])
+            log.warning(
+                "%d ICT-FaceKit files differ from the pinned upstream release (e.g. %s); loading them anyway",
+                len(unverified),
+                unverified[0],
+            )
         _write_cache(cache_file, model)
     index[fp] = key
     try:
@@ -251,8 +259,10 @@ def _parse_folder(folder: Path, expressions: list[str], identities: list[str]) -
     base = read_obj(folder / "generic_neutral_mesh.obj")
     neutral = base.positions
     if neutral.shape[0] != NUM_VERTICES:
-        raise InputFileError(f"{folder / 'generic_neutral_mesh.obj'} has {neutral.shape[0]} vertices, expected "
-                             f"{NUM_VERTICES} (ICT Face Model Light); the file is damaged or from another model")
+        raise InputFileError(
+            f"{folder / 'generic_neutral_mesh.obj'} has {neutral.shape[0]} vertices, expected "
+            f"{NUM_VERTICES} (ICT Face Model Light); the file is damaged or from another model"
+        )
     if (base.corner_uvs < 0).any():
         raise InputFileError(f"{folder / 'generic_neutral_mesh.obj'}: some face corners have no UV")
 
@@ -261,8 +271,10 @@ def _parse_folder(folder: Path, expressions: list[str], identities: list[str]) -
         for i, name in enumerate(files):
             pos = read_obj_positions(folder / name)
             if pos.shape[0] != NUM_VERTICES:
-                raise InputFileError(f"{folder / name} has {pos.shape[0]} vertices, expected {NUM_VERTICES}: the "
-                                     "file is truncated or from another model; re-extract or re-download it")
+                raise InputFileError(
+                    f"{folder / name} has {pos.shape[0]} vertices, expected {NUM_VERTICES}: the "
+                    "file is truncated or from another model; re-extract or re-download it"
+                )
             out[i] = pos - neutral
         return out
 
@@ -280,9 +292,12 @@ def _parse_folder(folder: Path, expressions: list[str], identities: list[str]) -
         landmark_vertices=landmarks,
         skin_vertices=skin,
         parts=dict(PARTS),
-        meta={"fitting_vertices": np.asarray(meta.get("idx_to_fitting_verts", []), dtype=np.int32),
-              "rigid_vertices": np.asarray(meta.get("idx_to_rigid_verts", []), dtype=np.int32),
-              "poly_groups": base.poly_groups, "groups": base.groups},
+        meta={
+            "fitting_vertices": np.asarray(meta.get("idx_to_fitting_verts", []), dtype=np.int32),
+            "rigid_vertices": np.asarray(meta.get("idx_to_rigid_verts", []), dtype=np.int32),
+            "poly_groups": base.poly_groups,
+            "groups": base.groups,
+        },
         identity_basis_cm=deltas(identities),
         expression_basis_cm=deltas([f"{e}.obj" for e in expressions]),
     )
@@ -330,8 +345,13 @@ def _read_cache(path: Path) -> LinearFaceModel | None:
         landmark_vertices=a["landmark_vertices"],
         skin_vertices=a["skin_vertices"],
         parts=dict(PARTS),
-        meta={"fitting_vertices": a["fitting_vertices"], "rigid_vertices": a["rigid_vertices"],
-              "poly_groups": a["poly_groups"], "groups": tuple(str(s) for s in a["groups"]), "cache": str(path)},
+        meta={
+            "fitting_vertices": a["fitting_vertices"],
+            "rigid_vertices": a["rigid_vertices"],
+            "poly_groups": a["poly_groups"],
+            "groups": tuple(str(s) for s in a["groups"]),
+            "cache": str(path),
+        },
         identity_basis_cm=a["identity_basis_cm"],
         expression_basis_cm=a["expression_basis_cm"],
     )

@@ -29,8 +29,10 @@ def _floats(lines: list[bytes], width: int, path: Path, what: str) -> np.ndarray
         # A line with a missing or extra component (a truncated write, a colour after the position).
         counts = [len(ln.split()) for ln in lines]
         bad = next(i for i, c in enumerate(counts) if c != width)
-        raise InputFileError(f"{path}: {what} line {bad + 1} has {counts[bad]} numbers, expected {width}; "
-                             "the file is damaged: re-extract or re-download it")
+        raise InputFileError(
+            f"{path}: {what} line {bad + 1} has {counts[bad]} numbers, expected {width}; "
+            "the file is damaged: re-extract or re-download it"
+        )
     return flat.reshape(-1, width).astype(np.float32)
 
 
@@ -86,15 +88,26 @@ def read_obj(path: str | Path) -> ObjMesh:
     cv = np.where(cv < 0, cv + len(positions), cv - 1)
     ct = np.where(ct < 0, ct + len(uvs), ct - 1)
     if cv.min() < 0 or cv.max() >= len(positions):
-        raise InputFileError(f"{path}: a face uses vertex {int(cv.max()) + 1} but the file has {len(positions)} "
-                             "vertices; the file is truncated or damaged")
+        raise InputFileError(
+            f"{path}: a face uses vertex {int(cv.max()) + 1} but the file has {len(positions)} "
+            "vertices; the file is truncated or damaged"
+        )
     if ct.max() >= len(uvs):
-        raise InputFileError(f"{path}: a face uses texture coordinate {int(ct.max()) + 1} but the file has "
-                             f"{len(uvs)}; the file is truncated or damaged")
+        raise InputFileError(
+            f"{path}: a face uses texture coordinate {int(ct.max()) + 1} but the file has "
+            f"{len(uvs)}; the file is truncated or damaged"
+        )
     offsets = np.zeros(len(sizes) + 1, dtype=np.int32)
     np.cumsum(sizes, out=offsets[1:])
-    return ObjMesh(positions, uvs, cv.astype(np.int32), ct.astype(np.int32), offsets,
-                   np.asarray(poly_groups, dtype=np.int32), tuple(groups))
+    return ObjMesh(
+        positions,
+        uvs,
+        cv.astype(np.int32),
+        ct.astype(np.int32),
+        offsets,
+        np.asarray(poly_groups, dtype=np.int32),
+        tuple(groups),
+    )
 
 
 def _read(path: Path) -> bytes:
