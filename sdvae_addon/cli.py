@@ -161,6 +161,35 @@ def _synth_stats(args) -> int:
     return 0
 
 
+def cmd_synth_map(args) -> int:
+    import numpy as np
+
+    from .corpus.expressions import EXPRESSION_NAMES, expression_table, parse_expression_arg
+    from .corpus.generator import DetailGenerator
+    from .detail import mapio
+    from .facemodel.ict import load_ict
+
+    model = load_ict(args.ict_facekit)
+    gen = DetailGenerator(model, args.size)
+    ident = gen.identity(args.seed, args.identity)
+    code = np.zeros(model.num_expressions, np.float32)
+    if args.preset:
+        if args.preset not in EXPRESSION_NAMES:
+            raise SdvaeError(f"unknown preset {args.preset!r}: use one of {', '.join(EXPRESSION_NAMES)}")
+        code += expression_table(model.expression_names)[EXPRESSION_NAMES.index(args.preset)]
+    if args.expression:
+        code += parse_expression_arg(args.expression, model.expression_names)
+    age = ident.age if args.age is None else args.age
+    m = gen.render(ident, code, age)
+    if str(args.out).lower().endswith(".png"):
+        mapio.write_png16(args.out, m)
+    else:
+        mapio.write_exr(args.out, m)
+    print(f"{args.out}: identity {args.identity} (seed {args.seed}) at {age:.1f} years, "
+          f"{int((code != 0).sum())} active blendshapes")
+    return 0
+
+
 def cmd_facescape(args) -> int:
     from .corpus.facescape_import import import_facescape
     from .facemodel.ict import load_ict
@@ -246,6 +275,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive (default: the search order)")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser(
+        "synth-map",
+        help="render one synthetic identity at any expression and age (ground truth)",
+        description="Render identity I of the corpus with --seed S at any expression code and any age (also outside "
+        "16-68, and coefficient mixes outside the 20 expressions): the ground truth the corpus' maps come from. "
+        "Writes EXR (float mm) or 16-bit PNG.",
+    )
+    p.add_argument("--identity", type=int, default=0, help="identity index (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
+    p.add_argument("--age", type=float, help="age in years (default: the identity's own)")
+    p.add_argument("--preset", help="one of the 20 FaceScape expressions, e.g. smile")
+    p.add_argument("--expression", help="blendshape coefficients, e.g. jawOpen=0.5,mouthSmile_LR=0.8 (added)")
+    p.add_argument("--size", type=int, default=256, help="map size in texels (default 256)")
+    p.add_argument("--out", required=True, help="output map (.exr or .png)")
+    p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive")
+    p.set_defaults(func=cmd_synth_map)
 
     p = sub.add_parser(
         "facescape",

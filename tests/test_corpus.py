@@ -201,6 +201,11 @@ def test_synth_command_resumes_to_the_same_bytes(ict_model, tmp_path):
     assert item["map"].shape == (1, 64, 64) and item["code"].shape == (53,)
     with pytest.raises(InputFileError, match="seed"):
         synthesize(tmp_path / "resumed", SynthConfig(identities=3, seed=6, size=64, maps_per_shard=20, workers=1))
+    manifest = json.loads((tmp_path / "full" / "manifest.json").read_text())
+    del manifest["code_names"]  # missing metadata
+    (tmp_path / "full" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputFileError, match="lacks or mangles 'code_names'"):
+        Corpus(tmp_path / "full")
 
 
 def test_synth_and_stats_cli(ict_model, tmp_path):
@@ -236,3 +241,16 @@ def test_bad_input(gen, ict_model):
 
     with pytest.raises(ShapeError, match="at least 1"):
         synthesize("/nonexistent/x", SynthConfig(identities=0))
+
+
+def test_synth_map_renders_ground_truth_at_any_age(ict_model, tmp_path, gen):
+    from sdvae_addon.cli import main
+    from sdvae_addon.detail import mapio
+
+    out = tmp_path / "old_smile.exr"
+    assert main(["synth-map", "--identity", "3", "--seed", "2", "--age", "85", "--preset", "smile",
+                 "--expression", "jawOpen=0.3", "--out", str(out)]) == 0
+    code = expression_table(ict_model.expression_names)[1] + expression_code({"jawOpen": 0.3},
+                                                                             ict_model.expression_names)
+    want = gen.render(gen.identity(2, 3), code, 85.0)
+    np.testing.assert_array_equal(mapio.read_map(out), want)

@@ -8,7 +8,7 @@ import tempfile
 import time
 
 
-def run(repeat: int = 5, identities: int = 24, workers: int = 2) -> dict:
+def run(repeat: int = 5, identities: int = 60, workers: int = 2) -> dict:
     from ..corpus import synth
     from ..corpus.preprocess import align_to_reference
 

@@ -26,7 +26,7 @@ from .wrinkles import Furrow, band_noise, bumps, draw_furrows, oriented_noise, p
 AGE_MIN, AGE_MAX = 16.0, 68.0
 STATIC_GROUPS = 4
 GLOBAL_GAIN = 2.6  # dynamic wrinkles' share; with OUTPUT_SCALE calibrated against real FaceScape statistics
-OUTPUT_SCALE = 1.25  # (`synth --stats`, README: "Corpus statistics")
+OUTPUT_SCALE = 1.3  # (`synth --stats`, README: "Corpus statistics")
 
 
 def age_factor(age: float) -> float:
@@ -127,8 +127,8 @@ class DetailGenerator:
         )
 
     def _static_lines(self, rng) -> tuple[np.ndarray, np.ndarray]:
-        """Static wrinkles in onset-age groups: group 0 is skin's microrelief (present from youth, deepening with
-        age); later groups add the identity's fine lines along its Langer lines, one group after another."""
+        """Static wrinkles in onset-age groups (group 0 from youth; the others appear one after another with age):
+        fine lines along an identity-specific direction field, and microrelief along the face's Langer lines."""
         a = self.anatomy
         inside = np.argwhere(a.face_mask > 0.9)  # (N, 2) rows, cols
         angle_field = band_noise(rng, self.size, 28.0) * np.radians(35)
@@ -149,8 +149,16 @@ class DetailGenerator:
                         pts.astype(np.float32), depth.astype(np.float32), np.full(n, rng.uniform(0.55, 0.8), np.float32)
                     )
                 )
-            relief = oriented_noise(rng, self._langer + rng.normal(0, 0.15), rng.uniform(1.6, 2.6), 0.6)
-            groups.append(draw_furrows(self.size, furrows) + relief * rng.uniform(0.03, 0.04))
+            groups.append(draw_furrows(self.size, furrows))
+        # Microrelief along the Langer lines: half of it from youth everywhere (group 0), the other half appearing
+        # region by region with the later groups (a smooth random partition of the face).
+        relief = oriented_noise(rng, self._langer + rng.normal(0, 0.15), rng.uniform(1.6, 2.6), 0.6)
+        relief *= rng.uniform(0.03, 0.04) * 1.6
+        logits = np.stack([band_noise(rng, self.size, 16.0) for _ in range(STATIC_GROUPS)]) * 2.0
+        share = np.exp(logits - logits.max(0))
+        share /= share.sum(0)
+        for g in range(STATIC_GROUPS):
+            groups[g] = groups[g] + relief * (0.5 * share[g] + (0.5 if g == 0 else 0.0))
         onsets[0] = min(onsets[0], 16.0)
         return np.stack(groups).astype(np.float32), onsets
 

@@ -46,8 +46,8 @@ def draw_furrows(size: int, furrows: list[Furrow], shoulder: float = 0.45) -> np
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, size - 1), min(y1, size - 1)
         if x1 < x0 or y1 < y0:
             continue
-        ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
-        p = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)  # (N, 2)
+        xs, ys = np.meshgrid(np.arange(x0, x1 + 1, dtype=np.float64), np.arange(y0, y1 + 1, dtype=np.float64))
+        p = np.stack([xs.ravel(), ys.ravel()], 1)  # (N, 2)
         a, b = pts[:-1], pts[1:]  # (S, 2)
         ab = b - a
         denom = np.maximum((ab**2).sum(1), 1e-12)
@@ -67,7 +67,10 @@ def draw_furrows(size: int, furrows: list[Furrow], shoulder: float = 0.45) -> np
 
 def band_noise(rng: np.random.Generator, size: int, sigma_px: float) -> np.ndarray:
     """(H, W) unit-variance Gaussian noise low-passed at `sigma_px`."""
-    n = ndimage.gaussian_filter(rng.standard_normal((size, size)).astype(np.float32), sigma_px, mode="wrap")
+    import cv2
+
+    n = rng.standard_normal((size, size)).astype(np.float32)
+    n = cv2.GaussianBlur(n, (0, 0), sigmaX=sigma_px, sigmaY=sigma_px, borderType=cv2.BORDER_REFLECT)
     return n / max(float(n.std()), 1e-12)
 
 
