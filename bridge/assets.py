@@ -17,5 +17,18 @@ def face_model(context=None):
     return _MODELS[path]
 
 
+def face_model_status(context=None) -> str:
+    """'' when the face model can be found, else the reason (cheap: file-system checks only, for panels)."""
+    from ..sdvae_addon.errors import SdvaeError
+    from ..sdvae_addon.facemodel.ict import locate_ict
+
+    prefs = preferences(context)
+    try:
+        locate_ict((prefs.ict_facekit_path or None) if prefs is not None else None)
+    except SdvaeError as e:
+        return str(e)
+    return ""
+
+
 def clear():
     _MODELS.clear()

@@ -91,6 +91,9 @@ class SDVAE_AddonPreferences(bpy.types.AddonPreferences):
             col = layout.column()
             col.label(text="Face model not found", icon="ERROR")
             col.label(text=str(e)[:200])
+        row = layout.row()
+        row.operator("sdvae.get_face_model", text="Install from Archive...", icon="FILE_ARCHIVE")
+        row.operator("sdvae.get_face_model", text="Download", icon="URL").download = True
 
 
 classes = (SDVAE_PG_float, SDVAE_PG_object, SDVAE_AddonPreferences)

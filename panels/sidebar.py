@@ -13,7 +13,16 @@ class VIEW3D_PT_sdvae_face(bpy.types.Panel):
     bl_category = "SDVAE"
 
     def draw(self, context):
+        from ..bridge.assets import face_model_status
+
         layout = self.layout
+        problem = face_model_status(context)
+        if problem:
+            box = layout.box()
+            box.label(text="Face model not found", icon="ERROR")
+            row = box.row()
+            row.operator("sdvae.get_face_model", text="From Archive...", icon="FILE_ARCHIVE")
+            row.operator("sdvae.get_face_model", text="Download", icon="URL").download = True
         layout.operator("sdvae.add_face", icon="USER")
         ob = context.active_object
         if ob is None or not ob.sdvae.is_face:

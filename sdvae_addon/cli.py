@@ -185,8 +185,10 @@ def cmd_synth_map(args) -> int:
         mapio.write_png16(args.out, m)
     else:
         mapio.write_exr(args.out, m)
-    print(f"{args.out}: identity {args.identity} (seed {args.seed}) at {age:.1f} years, "
-          f"{int((code != 0).sum())} active blendshapes")
+    print(
+        f"{args.out}: identity {args.identity} (seed {args.seed}) at {age:.1f} years, "
+        f"{int((code != 0).sum())} active blendshapes"
+    )
     return 0
 
 

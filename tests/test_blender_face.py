@@ -169,3 +169,47 @@ def test_disable_and_enable_again(addon):
     assert not hasattr(bpy.ops.sdvae, "add_face") or not hasattr(bpy.types.Object, "sdvae")
     addon_utils.enable("bl_ext.user_default.sdvae", default_set=True)
     assert hasattr(bpy.types.Object, "sdvae") and bpy.ops.sdvae.add_face.poll()
+
+
+def test_get_face_model_from_archive_and_offline(addon, tmp_path, monkeypatch):
+    from conftest import ICT_ARCHIVE
+
+    monkeypatch.setenv("SDVAE_CACHE_DIR", str(tmp_path / "cache"))
+    assert not bpy.app.online_access
+    with pytest.raises(RuntimeError, match="Online access is off"):
+        bpy.ops.sdvae.get_face_model(download=True)
+    assert bpy.ops.sdvae.get_face_model(filepath=str(ICT_ARCHIVE)) == {"FINISHED"}
+    assert (tmp_path / "cache" / "ict-facekit" / "FaceXModel" / "generic_neutral_mesh.obj").is_file()
+    monkeypatch.delenv("SDVAE_ICT_FACEKIT")
+    assert addon.bridge.assets.face_model_status() == ""  # found in the user cache now
+
+
+class _Recorder:
+    """A stand-in for bpy's UILayout that records what draw() asks for (panels cannot draw headless)."""
+
+    def __init__(self, log):
+        self.log = log
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            self.log.append((name, args, kwargs))
+            return _Recorder(self.log)
+
+        return call
+
+
+def test_sidebar_panel_draws(clean_scene, monkeypatch, tmp_path):
+    panel = bpy.types.VIEW3D_PT_sdvae_face
+    log = []
+    panel.draw(type("P", (), {"layout": _Recorder(log)})(), bpy.context)
+    assert ("operator", ("sdvae.add_face",), {"icon": "USER"}) in log
+    assert any(c[0] == "label" and "Select an SDVAE face" in c[2].get("text", "") for c in log)
+    add_face(0)
+    log.clear()
+    panel.draw(type("P", (), {"layout": _Recorder(log)})(), bpy.context)
+    props = [c[1][1] for c in log if c[0] == "prop"]
+    assert {"subdivision_level", "detail_strength", "image"} <= set(props)
+    monkeypatch.setenv("SDVAE_ICT_FACEKIT", str(tmp_path / "missing"))
+    log.clear()
+    panel.draw(type("P", (), {"layout": _Recorder(log)})(), bpy.context)
+    assert any(c[0] == "operator" and c[1] == ("sdvae.get_face_model",) for c in log)
