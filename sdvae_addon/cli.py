@@ -213,6 +213,59 @@ def cmd_facescape(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    from .model.net import ModelConfig
+    from .model.train import TrainConfig, train
+
+    mcfg = ModelConfig(size=args.size, latent=args.latent)
+    tcfg = TrainConfig(
+        steps=args.steps,
+        minutes=args.minutes,
+        batch=args.batch,
+        lr=args.lr,
+        disentangle=args.disentangle,
+        bf16=args.bf16,
+        seed=args.seed,
+        val_every=args.val_every,
+        ckpt_every=args.ckpt_every,
+        anneal_steps=args.anneal_steps,
+    )
+    from tqdm import tqdm
+
+    import torch
+
+    if int(os.environ.get("RANK", "0")) == 0:
+        from .model.net import SDVAE
+
+        net = SDVAE(mcfg)
+        print(
+            f"SDVAE: {net.parameter_count() / 1e6:.2f} M parameters (encoder "
+            f"{net.parameter_count('encoder') / 1e6:.2f} M, decoder {net.parameter_count('decoder') / 1e6:.2f} M, "
+            f"discriminators {net.parameter_count('discriminators') / 1e6:.2f} M); torch {torch.__version__}, "
+            f"{'CUDA' if torch.cuda.is_available() else 'CPU'}",
+            file=sys.stderr,
+        )
+    bar = tqdm(total=args.steps, desc="train", unit="step", disable=None or int(os.environ.get("RANK", "0")) != 0)
+    last = None
+    for row in train(args.data, args.out, mcfg, tcfg, resume=args.resume):
+        if bar.n == 0 and row["step"] > 1:
+            bar.update(row["step"] - 1)
+        bar.update(1)
+        post = {"rec": f"{row['rec']:.3f}"}
+        if "val_rmse_mm" in row:
+            post["val_rmse_mm"] = f"{row['val_rmse_mm']:.4f}"
+        bar.set_postfix(post)
+        last = row
+    bar.close()
+    if last is not None and int(os.environ.get("RANK", "0")) == 0:
+        print(
+            json.dumps(last)
+            if args.json
+            else f"stopped at step {last['step']} ({last['samples']} samples, {last['elapsed_s'] / 60:.1f} min)"
+        )
+    return 0
+
+
 def cmd_bench(args) -> int:
     import importlib
 
@@ -325,6 +378,37 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--ict-facekit", metavar="PATH", help="face model whose 53 blendshape names code expressions")
     p.set_defaults(func=cmd_facescape)
+
+    p = sub.add_parser(
+        "train",
+        help="train the SDVAE detail model on a corpus",
+        description="Train the SDVAE (encoder, conditional decoder, expression and age discriminators behind an "
+        "annealed gradient-reversal layer) on a corpus from `synth` or `facescape`. Writes RUN/checkpoint.safetensors "
+        "(weights, optimizer, config; never pickle), history.json and curves.png; --resume continues a killed run at "
+        "the same step with the same result. Runs unchanged under torchrun --nproc-per-node N.",
+    )
+    p.add_argument("--data", required=True, help="corpus folder")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--latent", type=int, default=128, help="identity latent size (4-256; default 128)")
+    p.add_argument("--size", type=int, default=256, help="map size (must match the corpus)")
+    p.add_argument("--steps", type=int, default=20000, help="training steps (upper bound)")
+    p.add_argument("--minutes", type=float, default=0.0, help="wall-clock budget; stops and checkpoints (0: none)")
+    p.add_argument("--batch", type=int, default=12, help="batch size per process (8-16 run fastest on this CPU)")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate")
+    p.add_argument("--anneal-steps", type=int, default=4000, help="steps over which the reversal factor rises 0 -> 9")
+    p.add_argument(
+        "--disentangle",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="train with the discriminators (L_dis); --no-disentangle is the ablation",
+    )
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bfloat16 autocast")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-every", type=int, default=500, help="validation RMSE every N steps")
+    p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--json", action="store_true", help="print the last statistics as JSON")
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
         "bench",

@@ -1,0 +1,1 @@
+"""The SDVAE detail model: networks, training, the latent prior, checkpoints, fast decoding."""

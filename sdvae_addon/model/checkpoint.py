@@ -1,0 +1,158 @@
+"""Self-describing, pickle-free checkpoints: weights (and optionally the optimizer and the latent prior) in
+safetensors, the model configuration and training state as JSON metadata, so a model is rebuilt from the file alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import CheckpointError, SdvaeError
+from ..paths import atomic_path
+
+FORMAT = "sdvae-checkpoint"
+FORMAT_VERSION = "1"
+CHECKPOINT_FILE = "checkpoint.safetensors"
+PACKAGE_CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
+
+
+@dataclasses.dataclass
+class Loaded:
+    model: Any  # SDVAE, in eval mode
+    config: Any  # ModelConfig
+    train_state: dict
+    meta: dict
+    prior: Any | None  # GaussianMixturePrior
+    optimizer_state: dict | None
+    path: Path
+
+
+def resolve(name_or_path: str | os.PathLike) -> Path:
+    """A checkpoint file from a name shipped with the package ("default"), a file, or a run folder."""
+    p = Path(name_or_path).expanduser()
+    if p.is_dir():
+        p = p / CHECKPOINT_FILE
+    elif not p.exists() and not p.suffix:
+        shipped = PACKAGE_CHECKPOINTS / f"{name_or_path}.safetensors"
+        if shipped.exists():
+            return shipped
+        names = (
+            sorted(q.stem for q in PACKAGE_CHECKPOINTS.glob("*.safetensors")) if PACKAGE_CHECKPOINTS.is_dir() else []
+        )
+        raise CheckpointError(
+            f"no checkpoint named {str(name_or_path)!r} (shipped: {', '.join(names) or 'none'}); "
+            "pass a .safetensors file or a training run folder"
+        )
+    if not p.is_file():
+        raise CheckpointError(
+            f"checkpoint not found at {p}: pass a .safetensors file, a run folder holding "
+            f"{CHECKPOINT_FILE}, or a shipped name such as 'default'"
+        )
+    return p
+
+
+def save(
+    path: str | os.PathLike,
+    model,
+    *,
+    optimizer=None,
+    train_state: dict | None = None,
+    prior=None,
+    meta: dict | None = None,
+    half: bool = False,
+) -> Path:
+    """Write a checkpoint atomically. `half` stores floating weights as float16 (shipping; not for resuming)."""
+    import torch
+    from safetensors.torch import save_file
+
+    tensors: dict[str, torch.Tensor] = {}
+    for k, v in model.state_dict().items():
+        v = v.detach().cpu()
+        tensors[f"model.{k}"] = (v.half() if half and v.is_floating_point() else v).contiguous()
+    opt_meta = None
+    if optimizer is not None:
+        sd = optimizer.state_dict()
+        for pid, st in sd["state"].items():
+            for k, v in st.items():
+                t = v if isinstance(v, torch.Tensor) else torch.tensor(v)
+                tensors[f"opt.{pid}.{k}"] = t.detach().cpu().contiguous()
+        opt_meta = sd["param_groups"]
+    if prior is not None:
+        for k, v in prior.to_tensors().items():
+            tensors[k] = torch.from_numpy(np.ascontiguousarray(v))
+    metadata = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": json.dumps(model.config.to_dict()),
+        "train_state": json.dumps(train_state or {}),
+        "meta": json.dumps(meta or {}),
+    }
+    if opt_meta is not None:
+        metadata["optimizer_param_groups"] = json.dumps(opt_meta)
+    path = Path(path)
+    with atomic_path(path, suffix=".safetensors") as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
+    return path
+
+
+def load(name_or_path: str | os.PathLike, device: str = "cpu", with_optimizer: bool = False) -> Loaded:
+    """Rebuild the model (and optionally the optimizer state) from a checkpoint, with clear errors."""
+    import torch
+    from safetensors import safe_open
+
+    from .net import SDVAE, ModelConfig
+
+    path = resolve(name_or_path)
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            metadata = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (OSError, ValueError, RuntimeError, Exception) as e:  # safetensors raises its own SafetensorError
+        if isinstance(e, SdvaeError):
+            raise
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint ({type(e).__name__}: {e}); it is truncated or "
+            "corrupt: copy it again or retrain"
+        ) from None
+    if metadata.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is a safetensors file but not an SDVAE checkpoint (no '{FORMAT}' metadata)")
+    try:
+        config = ModelConfig.from_dict(json.loads(metadata["config"]))
+        train_state = json.loads(metadata.get("train_state", "{}"))
+        meta = json.loads(metadata.get("meta", "{}"))
+    except (KeyError, json.JSONDecodeError, TypeError, SdvaeError) as e:
+        raise CheckpointError(f"{path}: its configuration cannot be read ({e}); the file is damaged") from None
+    model = SDVAE(config)
+    want = model.state_dict()
+    got = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
+    missing = sorted(set(want) - set(got))
+    unexpected = sorted(set(got) - set(want))
+    wrong = sorted(k for k in set(want) & set(got) if tuple(want[k].shape) != tuple(got[k].shape))
+    if missing or unexpected or wrong:
+        raise CheckpointError(
+            f"{path} does not match its own configuration (missing {missing[:3]}, unexpected {unexpected[:3]}, "
+            f"wrong shapes {wrong[:3]}): it was written by another version or edited; retrain or re-export it"
+        )
+    model.load_state_dict({k: v.to(want[k].dtype) for k, v in got.items()})
+    model.to(device).eval()
+    prior = None
+    if any(k.startswith("prior.") for k in tensors):
+        from .prior import GaussianMixturePrior
+
+        prior = GaussianMixturePrior.from_tensors({k: v.numpy() for k, v in tensors.items() if k.startswith("prior.")})
+    opt_state = None
+    if with_optimizer:
+        if "optimizer_param_groups" not in metadata:
+            raise CheckpointError(f"{path} holds no optimizer state (a shipped checkpoint?): cannot resume from it")
+        state: dict[int, dict] = {}
+        for k, v in tensors.items():
+            if k.startswith("opt."):
+                _, pid, name = k.split(".", 2)
+                state.setdefault(int(pid), {})[name] = v
+        opt_state = {"state": state, "param_groups": json.loads(metadata["optimizer_param_groups"])}
+    return Loaded(model, config, train_state, meta, prior, opt_state, path)

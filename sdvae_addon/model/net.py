@@ -1,0 +1,204 @@
+"""The SDVAE networks (paper §3.2): encoder E (identity posterior), decoder G_f(z_id, z_exp, z_age), and the
+expression and age discriminators behind a gradient-reversal layer.
+
+Shapes: B batch, Z identity latent, E expression coefficients (53 for ICT-FaceKit), H = W = config.size.
+Maps enter and leave in millimetres, scaled by `config.map_scale_mm` inside the network (unit-variance-ish).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+from torch import nn
+
+from ..errors import ShapeError
+
+AGE_MIN, AGE_MAX = 16.0, 68.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to rebuild the networks from a checkpoint (stored as its JSON metadata)."""
+
+    size: int = 256  # map resolution (power of two, >= 16)
+    latent: int = 128  # identity code length Z (paper: 4..256)
+    expressions: int = 53  # expression code length E (the face model's blendshapes)
+    channels: tuple[int, ...] = (8, 16, 32, 64, 128, 256)  # per resolution level, fine to coarse
+    deep_from: int = 128  # levels with at least this many channels get a second convolution (cheap: low res)
+    bottleneck: int = 4  # spatial size of the coarsest feature map
+    disc_hidden: int = 256  # discriminator MLP width
+    map_scale_mm: float = 0.1  # maps are divided by this inside the network
+
+    def __post_init__(self):
+        if self.size < 16 or self.size & (self.size - 1):
+            raise ShapeError(f"size must be a power of two >= 16, got {self.size}")
+        if not 1 <= self.latent <= 1024:
+            raise ShapeError(f"latent must be in 1..1024, got {self.latent}")
+        if self.size // 2 ** len(self.channels) != self.bottleneck:
+            # Fewer levels for small test maps: keep the finest channels, drop the coarse ones.
+            levels = int(math.log2(self.size // self.bottleneck))
+            if levels < 1:
+                raise ShapeError(f"size {self.size} is too small for a {self.bottleneck}² bottleneck")
+            object.__setattr__(
+                self,
+                "channels",
+                tuple(self.channels[:levels])
+                if levels <= len(self.channels)
+                else tuple(self.channels) + (self.channels[-1],) * (levels - len(self.channels)),
+            )
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["channels"] = list(self.channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ShapeError(f"unknown model settings {sorted(unknown)}: the checkpoint is from a newer version")
+        d = dict(d)
+        if "channels" in d:
+            d["channels"] = tuple(int(c) for c in d["channels"])
+        return cls(**d)
+
+
+def normalise_age(age_years):
+    """Age in years -> [-1, 1] over the trained range [16, 68] (linear; extrapolates outside)."""
+    return (age_years - AGE_MIN) / (AGE_MAX - AGE_MIN) * 2.0 - 1.0
+
+
+def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.InstanceNorm2d(cout, affine=True), nn.ELU())
+
+
+class Encoder(nn.Module):
+    """E: map (B, 1, H, W) mm -> identity posterior mean and log-variance, (B, Z) each."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        layers, cin = [], 1
+        for c in cfg.channels:
+            layers.append(_block(cin, c, 2))
+            if c >= cfg.deep_from:
+                layers.append(_block(c, c, 1))
+            cin = c
+        self.features = nn.Sequential(*layers)
+        self.fc = nn.Linear(cin * cfg.bottleneck**2, 2 * cfg.latent)
+        self.scale = cfg.map_scale_mm
+
+    def forward(self, map_mm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.features(map_mm / self.scale)  # (B, C, 4, 4)
+        mu, logvar = self.fc(h.flatten(1)).chunk(2, dim=1)
+        return mu, logvar.clamp(-12.0, 8.0)
+
+
+class Decoder(nn.Module):
+    """G_f: (z_id (B, Z), expression (B, E), age_norm (B,)) -> map (B, 1, H, W) mm.
+
+    The conditions enter at the bottleneck and again at every resolution (as per-channel biases), so expression
+    and age can shape details at every scale.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        chans = list(reversed(cfg.channels))  # coarse to fine
+        cond = cfg.latent + cfg.expressions + 1
+        self.bottleneck = cfg.bottleneck
+        self.c0 = chans[0]
+        self.fc = nn.Linear(cond, chans[0] * cfg.bottleneck**2)
+        self.ups = nn.ModuleList()
+        self.films = nn.ModuleList()
+        cin = chans[0]
+        for c in chans:
+            extra = [_block(c, c, 1)] if c >= cfg.deep_from else []
+            self.ups.append(nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), _block(cin, c, 1), *extra))
+            self.films.append(nn.Linear(cfg.expressions + 1, c))
+            cin = c
+        self.out = nn.Conv2d(cin, 1, 3, 1, 1)
+        self.scale = cfg.map_scale_mm
+
+    def forward(self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor) -> torch.Tensor:
+        cond = torch.cat([expression, age_norm[:, None]], dim=1)  # (B, E + 1)
+        h = self.fc(torch.cat([z_id, cond], dim=1)).view(-1, self.c0, self.bottleneck, self.bottleneck)
+        for up, film in zip(self.ups, self.films, strict=True):
+            h = up(h) + film(cond)[:, :, None, None]
+        return self.out(h) * self.scale  # (B, 1, H, W) mm
+
+
+class GradReverse(torch.autograd.Function):
+    """Identity forward; gradient multiplied by −λ backward (Ganin & Lempitsky's gradient-reversal layer)."""
+
+    @staticmethod
+    def forward(ctx, x, lam):
+        ctx.lam = float(lam)
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return -ctx.lam * grad, None
+
+
+def grad_reverse(x: torch.Tensor, lam: float) -> torch.Tensor:
+    return GradReverse.apply(x, lam)
+
+
+class Discriminator(nn.Module):
+    """A 3-layer MLP telling coupled (z_id, code) pairs from independent ones (logit > 0: coupled).
+
+    The code (E values for expression, 1 for age) is repeated to about Z values so both inputs weigh alike.
+    """
+
+    def __init__(self, latent: int, code: int, hidden: int):
+        super().__init__()
+        self.repeat = max(1, round(latent / code))
+        self.net = nn.Sequential(
+            nn.Linear(latent + code * self.repeat, hidden),
+            nn.LeakyReLU(0.2),
+            nn.Linear(hidden, hidden),
+            nn.LeakyReLU(0.2),
+            nn.Linear(hidden, 1),
+        )
+
+    def forward(self, z_id: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([z_id, code.repeat(1, self.repeat)], dim=1)).squeeze(1)
+
+
+class SDVAE(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.config = cfg
+        self.encoder = Encoder(cfg)
+        self.decoder = Decoder(cfg)
+        self.d_exp = Discriminator(cfg.latent, cfg.expressions, cfg.disc_hidden)
+        self.d_age = Discriminator(cfg.latent, 1, cfg.disc_hidden)
+
+    def encode(self, map_mm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 1, H, W) or (B, H, W) mm -> (mu, logvar), (B, Z) each."""
+        if map_mm.dim() == 3:
+            map_mm = map_mm[:, None]
+        if map_mm.shape[-2:] != (self.config.size, self.config.size):
+            raise ShapeError(f"maps must be {self.config.size}x{self.config.size}, got {tuple(map_mm.shape[-2:])}")
+        return self.encoder(map_mm)
+
+    def decode(self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor) -> torch.Tensor:
+        """-> (B, 1, H, W) mm."""
+        if expression.shape[-1] != self.config.expressions:
+            raise ShapeError(
+                f"expression codes must have {self.config.expressions} entries, got {expression.shape[-1]}"
+            )
+        if z_id.shape[-1] != self.config.latent:
+            raise ShapeError(f"identity codes must have {self.config.latent} entries, got {z_id.shape[-1]}")
+        return self.decoder(z_id, expression, age_norm)
+
+    def parameter_count(self, part: str | None = None) -> int:
+        mods = {
+            "encoder": self.encoder,
+            "decoder": self.decoder,
+            "discriminators": nn.ModuleList([self.d_exp, self.d_age]),
+        }
+        target = mods[part] if part else self
+        return sum(p.numel() for p in target.parameters())

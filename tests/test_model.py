@@ -1,0 +1,256 @@
+"""The SDVAE networks and training on tiny configurations: learning, gradient reversal, discriminators,
+checkpoints (round trip, resume, bad files) and two-process DistributedDataParallel."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from sdvae_addon.errors import CheckpointError, ShapeError  # noqa: E402
+from sdvae_addon.model import checkpoint  # noqa: E402
+from sdvae_addon.model.net import SDVAE, Discriminator, ModelConfig, grad_reverse, normalise_age  # noqa: E402
+from sdvae_addon.model.train import TrainConfig, batch_indices, train  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ModelConfig(size=32, latent=8)
+
+
+@pytest.fixture(scope="module")
+def tiny_corpus(ict_model, tmp_path_factory):
+    from sdvae_addon.corpus.synth import SynthConfig, synthesize
+
+    out = tmp_path_factory.mktemp("tiny") / "corpus"
+    synthesize(out, SynthConfig(identities=10, seed=3, size=32, workers=1, misalign_px=0.0))
+    return out
+
+
+def test_config_and_parameter_count():
+    net = SDVAE(ModelConfig())
+    assert 4e6 < net.parameter_count() < 9e6  # the paper's network has 7.7 M
+    assert ModelConfig(size=32).channels == (8, 16, 32)  # fewer levels for small maps
+    cfg = ModelConfig(size=64, latent=16)
+    assert ModelConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ShapeError, match="power of two"):
+        ModelConfig(size=100)
+    with pytest.raises(ShapeError, match="unknown model settings"):
+        ModelConfig.from_dict({"size": 32, "wings": 2})
+    assert normalise_age(16.0) == -1.0 and normalise_age(68.0) == 1.0 and normalise_age(94.0) == 2.0
+
+
+def test_shapes_and_bad_input():
+    net = SDVAE(TINY)
+    mu, logvar = net.encode(torch.zeros(2, 32, 32))
+    assert mu.shape == logvar.shape == (2, 8)
+    out = net.decode(mu, torch.zeros(2, 53), torch.zeros(2))
+    assert out.shape == (2, 1, 32, 32)
+    with pytest.raises(ShapeError, match="maps must be 32x32"):
+        net.encode(torch.zeros(1, 1, 64, 64))
+    with pytest.raises(ShapeError, match="53 entries"):
+        net.decode(mu, torch.zeros(2, 52), torch.zeros(2))
+
+
+def test_gradient_reversal_flips_gradients_numerically():
+    torch.manual_seed(0)
+    x = torch.randn(5, 3, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(5, 3, dtype=torch.float64)
+
+    def f(t):
+        return (torch.sin(t) * w).sum()
+
+    y = grad_reverse(x, 0.7)
+    torch.testing.assert_close(y, x)  # identity forward
+    f(y).backward()
+    # Finite differences of the forward pass, element by element: the reversed gradient is -λ times them.
+    eps = 1e-6
+    fd = torch.zeros_like(x)
+    with torch.no_grad():
+        for i in range(5):
+            for j in range(3):
+                d = torch.zeros_like(x)
+                d[i, j] = eps
+                fd[i, j] = (f(x + d) - f(x - d)) / (2 * eps)
+    torch.testing.assert_close(x.grad, -0.7 * fd, rtol=1e-6, atol=1e-8)
+
+
+def _train_discriminator(z, code, steps=300):
+    disc = Discriminator(z.shape[1], code.shape[1], 64)
+    opt = torch.optim.Adam(disc.parameters(), 1e-2)
+    n = len(z)
+    for _ in range(steps):
+        perm = torch.randperm(n)
+        logits = torch.cat([disc(z, code), disc(z, code[perm])])
+        labels = torch.cat([torch.ones(n), torch.zeros(n)])
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return disc
+
+
+def _accuracy(disc, z, code):
+    with torch.no_grad():
+        coupled = (disc(z, code) > 0).float().mean()
+        independent = (disc(z, code[torch.randperm(len(z))]) < 0).float().mean()
+    return float((coupled + independent) / 2)
+
+
+def test_discriminator_tells_coupled_from_permuted():
+    torch.manual_seed(0)
+    mix = torch.randn(3, 5)
+    z = torch.randn(512, 8)
+    disc = _train_discriminator(z, torch.tanh(z[:, :3] @ mix))  # codes that depend on z: coupled data
+    z_test = torch.randn(512, 8)
+    assert _accuracy(disc, z_test, torch.tanh(z_test[:, :3] @ mix)) > 0.85
+    # When codes do not depend on z, nothing can be learnt: held-out accuracy stays at chance.
+    disc = _train_discriminator(z, torch.tanh(torch.randn(512, 3) @ mix))
+    assert abs(_accuracy(disc, z_test, torch.tanh(torch.randn(512, 3) @ mix)) - 0.5) < 0.1
+
+
+def test_batches_are_a_function_of_the_step():
+    a = batch_indices(7, 100, 12, 1, 0, seed=3)
+    np.testing.assert_array_equal(a, batch_indices(7, 100, 12, 1, 0, seed=3))
+    whole = np.concatenate([batch_indices(s, 100, 10, 1, 0, 3) for s in range(10)])
+    assert sorted(whole) == list(range(100))  # one epoch visits every map once
+    r0, r1 = batch_indices(2, 100, 5, 2, 0, 3), batch_indices(2, 100, 5, 2, 1, 3)
+    assert not set(r0) & set(r1)  # ranks share out a global batch
+
+
+def test_training_lowers_the_loss(tiny_corpus, tmp_path):
+    from sdvae_addon.corpus.store import Corpus
+    from sdvae_addon.model.train import losses
+
+    corpus = Corpus(tiny_corpus)
+    rows = corpus.indices("train")[:8]
+    maps = torch.from_numpy(corpus.maps(rows)).float()[:, None]
+    codes = torch.from_numpy(corpus.code[rows]).float()
+    ages = torch.from_numpy(normalise_age(corpus.age[rows].astype(np.float32)))
+    torch.manual_seed(0)
+    net = SDVAE(TINY)
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    cfg = TrainConfig(bf16=False)
+
+    def batch_loss(step):
+        return losses(net, maps, codes, ages, step, cfg, torch.Generator().manual_seed(0))
+
+    before = float(batch_loss(0)[1]["rec"])
+    for step in range(40):
+        loss, _ = batch_loss(step)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = float(batch_loss(0)[1]["rec"])
+    assert after < 0.5 * before, (before, after)
+
+    # The training loop runs end to end: statistics, annealed reversal factor, checkpoint and curves.
+    cfg = TrainConfig(steps=12, batch=4, val_every=12, ckpt_every=12, bf16=True, anneal_steps=6)
+    out = list(train(tiny_corpus, tmp_path / "run", TINY, cfg))
+    assert len(out) == 12 and out[-1]["lambda"] > 8.5 and {"d_exp", "d_age", "kl"} <= set(out[-1])
+    assert out[-1]["val_rmse_mm"] > 0 and (tmp_path / "run" / "curves.png").stat().st_size > 1000
+
+
+def test_resume_continues_at_the_same_step_with_the_same_result(tiny_corpus, tmp_path):
+    cfg = TrainConfig(steps=8, batch=4, val_every=100, ckpt_every=4, bf16=False)
+    straight = list(train(tiny_corpus, tmp_path / "a", TINY, cfg))
+    first = []
+    for row in train(tiny_corpus, tmp_path / "b", TINY, cfg):
+        first.append(row)
+        if row["step"] == 4:
+            break  # killed right after the step-4 checkpoint
+    resumed = list(train(tiny_corpus, tmp_path / "b", TINY, cfg, resume=True))
+    assert resumed[0]["step"] == 5
+    assert [r["loss"] for r in first + resumed] == [r["loss"] for r in straight]
+    a = checkpoint.load(tmp_path / "a")
+    b = checkpoint.load(tmp_path / "b")
+    for (ka, va), (kb, vb) in zip(a.model.state_dict().items(), b.model.state_dict().items(), strict=True):
+        assert ka == kb and torch.equal(va, vb), ka
+    with pytest.raises(Exception, match="already holds a training run"):
+        next(train(tiny_corpus, tmp_path / "a", TINY, cfg))
+
+
+def test_checkpoint_round_trip_is_bit_exact(tmp_path):
+    torch.manual_seed(1)
+    net = SDVAE(TINY)
+    path = checkpoint.save(tmp_path / "c.safetensors", net, train_state={"step": 3}, meta={"note": "x"})
+    loaded = checkpoint.load(path)
+    assert loaded.config == TINY and loaded.train_state == {"step": 3} and loaded.meta == {"note": "x"}
+    for (k, v), (k2, v2) in zip(net.state_dict().items(), loaded.model.state_dict().items(), strict=True):
+        assert k == k2 and torch.equal(v, v2), k
+    x = torch.randn(2, 1, 32, 32) * 0.1
+    with torch.no_grad():
+        net.eval()
+        torch.testing.assert_close(net.encode(x)[0], loaded.model.encode(x)[0], rtol=0, atol=0)
+
+
+def test_bad_checkpoints(tmp_path):
+    net = SDVAE(TINY)
+    good = checkpoint.save(tmp_path / "good.safetensors", net)
+    data = good.read_bytes()
+    (tmp_path / "trunc.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        checkpoint.load(tmp_path / "trunc.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"\x00" * 100)
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        checkpoint.load(tmp_path / "junk.safetensors")
+    from safetensors.torch import save_file
+
+    save_file({"x": torch.zeros(2)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(CheckpointError, match="not an SDVAE checkpoint"):
+        checkpoint.load(tmp_path / "other.safetensors")
+    sd = {f"model.{k}": v for k, v in net.state_dict().items()}
+    sd["model.decoder.out.weight"] = torch.zeros(3, 3)
+    meta = {"format": "sdvae-checkpoint", "format_version": "1", "config": json.dumps(TINY.to_dict())}
+    save_file(sd, str(tmp_path / "mismatch.safetensors"), metadata=meta)
+    with pytest.raises(CheckpointError, match="does not match its own configuration"):
+        checkpoint.load(tmp_path / "mismatch.safetensors")
+    with pytest.raises(CheckpointError, match="checkpoint not found"):
+        checkpoint.load(tmp_path / "missing.safetensors")
+    with pytest.raises(CheckpointError, match="no checkpoint named 'nonexistent'"):
+        checkpoint.load("nonexistent")
+    with pytest.raises(CheckpointError, match="holds no optimizer state"):
+        checkpoint.load(good, with_optimizer=True)
+
+
+def test_two_process_ddp(tiny_corpus, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        "29533",
+        "-m",
+        "sdvae_addon",
+        "train",
+        "--data",
+        str(tiny_corpus),
+        "--out",
+        str(tmp_path / "ddp"),
+        "--size",
+        "32",
+        "--latent",
+        "8",
+        "--steps",
+        "6",
+        "--batch",
+        "4",
+        "--val-every",
+        "6",
+        "--ckpt-every",
+        "6",
+        "--no-bf16",
+        "--json",
+    ]
+    out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    loaded = checkpoint.load(tmp_path / "ddp")
+    assert loaded.train_state["world_size"] == 2 and loaded.train_state["samples"] == 6 * 4 * 2
