@@ -230,9 +230,8 @@ def cmd_train(args) -> int:
         ckpt_every=args.ckpt_every,
         anneal_steps=args.anneal_steps,
     )
-    from tqdm import tqdm
-
     import torch
+    from tqdm import tqdm
 
     if int(os.environ.get("RANK", "0")) == 0:
         from .model.net import SDVAE

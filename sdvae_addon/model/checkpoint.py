@@ -102,7 +102,6 @@ def save(
 
 def load(name_or_path: str | os.PathLike, device: str = "cpu", with_optimizer: bool = False) -> Loaded:
     """Rebuild the model (and optionally the optimizer state) from a checkpoint, with clear errors."""
-    import torch
     from safetensors import safe_open
 
     from .net import SDVAE, ModelConfig
