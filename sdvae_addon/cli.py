@@ -265,6 +265,81 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_encode(args) -> int:
+    from .api import DetailModel
+    from .detail import mapio
+    from .paths import atomic_write_text
+
+    model = DetailModel.load(args.run)
+    z = model.encode(mapio.read_map(args.map, size=model.size))
+    atomic_write_text(
+        args.out,
+        json.dumps(
+            {
+                "identity": [float(v) for v in z],
+                "latent": model.latent,
+                "checkpoint": model.source,
+                "map": str(args.map),
+            },
+            indent=1,
+        ),
+    )
+    print(f"{args.out}: identity code ({model.latent} values) of {args.map}")
+    return 0
+
+
+def cmd_generate(args) -> int:
+    import numpy as np
+
+    from .api import DetailModel
+    from .detail import mapio
+    from .errors import InputFileError
+
+    model = DetailModel.load(args.run)
+    if args.codes:
+        try:
+            z = np.asarray(json.loads(open(args.codes).read())["identity"], np.float32)
+        except (OSError, KeyError, ValueError, TypeError) as e:
+            raise InputFileError(f"{args.codes}: cannot read an identity code ({e}); write one with `encode`") from None
+    else:
+        z = model.sample(1, args.seed)[0]
+    m = model.decode(z, args.expression, args.age)
+    if str(args.out).lower().endswith(".png"):
+        mapio.write_png16(args.out, m)
+    else:
+        mapio.write_exr(args.out, m)
+    note = " (extrapolated: outside the trained 16-68)" if not 16 <= args.age <= 68 else ""
+    print(f"{args.out}: {m.shape[0]}x{m.shape[1]} map at {args.age:g} years{note}, std {float(m.std()):.3f} mm")
+    return 0
+
+
+def cmd_prior(args) -> int:
+    import numpy as np
+
+    from .corpus.store import Corpus
+    from .model import checkpoint
+    from .model.prior import fit_gmm
+
+    loaded = checkpoint.load(args.run, with_optimizer=True)
+    corpus = Corpus(args.data)
+    rows = corpus.indices("train")
+    import torch
+
+    codes = []
+    with torch.no_grad():
+        for k in range(0, len(rows), 64):
+            x = torch.from_numpy(corpus.maps(rows[k : k + 64])).float()[:, None]
+            codes.append(loaded.model.encode(x)[0].numpy())
+    prior = fit_gmm(np.concatenate(codes), components=args.components, seed=args.seed)
+    opt = torch.optim.Adam(loaded.model.parameters())
+    opt.load_state_dict(loaded.optimizer_state)
+    checkpoint.save(
+        loaded.path, loaded.model, optimizer=opt, train_state=loaded.train_state, prior=prior, meta=loaded.meta
+    )
+    print(f"{loaded.path}: Gaussian mixture prior ({args.components} components) over {len(rows)} training codes")
+    return 0
+
+
 def cmd_bench(args) -> int:
     import importlib
 
@@ -410,6 +485,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
+        "prior",
+        help="fit the latent prior (a Gaussian mixture) of a run and store it with it",
+        description="Encode every training map of the corpus with the run's encoder and fit a "
+        "Gaussian mixture (scikit-learn) to the codes; stored inside the checkpoint, with "
+        "a torch log_prob usable as the fitting regulariser.",
+    )
+    p.add_argument("--run", required=True, help="run folder or checkpoint")
+    p.add_argument("--data", required=True, help="the corpus the run was trained on")
+    p.add_argument("--components", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_prior)
+
+    p = sub.add_parser(
+        "encode",
+        help="encode a displacement map (EXR or 16-bit PNG, mm) to an identity code",
+        description="Write the identity code (posterior mean) of MAP as JSON.",
+    )
+    p.add_argument("map", help="displacement map in mm (EXR, or 16-bit PNG in FaceScape's convention)")
+    p.add_argument("--run", default="default", help="checkpoint: a name ('default'), file or run folder")
+    p.add_argument("--out", required=True, help="CODES.json")
+    p.set_defaults(func=cmd_encode)
+
+    p = sub.add_parser(
+        "generate",
+        help="decode an identity at an age and expression into a map",
+        description="Decode an identity code (from `encode`, or sampled from the prior with --seed) "
+        "at --age years and --expression name=value,... into MAP.exr (float mm) or a "
+        "16-bit PNG. Ages outside 16-68 extrapolate.",
+    )
+    p.add_argument("--run", default="default", help="checkpoint: a name ('default'), file or run folder")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--codes", help="CODES.json written by `encode`")
+    g.add_argument("--seed", type=int, help="sample an identity from the prior")
+    p.add_argument("--age", type=float, default=30.0, help="age in years (default 30)")
+    p.add_argument("--expression", default="", help="blendshape coefficients, e.g. jawOpen=0.5,mouthSmile_LR=0.8")
+    p.add_argument("--out", required=True, help="MAP.exr or MAP.png")
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser(
         "bench",
         help="measure and print figures (medians)",
         description="facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "
@@ -417,7 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
         "identities, 2 workers, alignment included) and the time of its parts. Medians "
         "over --repeat runs.",
     )
-    p.add_argument("name", choices=["facemodel", "synth"])
+    p.add_argument("name", choices=["facemodel", "synth", "decode"])
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeat", type=int, default=5, help="runs per timing (median reported)")
     p.set_defaults(func=cmd_bench)

@@ -237,7 +237,18 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
         if rank == 0:
             history.append(row)
         if rank == 0 and (done % cfg.ckpt_every == 0 or done == cfg.steps):
-            _save(out, net, opt, model_config, cfg, done, elapsed0 + time.perf_counter() - t0, history, world)
+            _save(
+                out,
+                net,
+                opt,
+                model_config,
+                cfg,
+                done,
+                elapsed0 + time.perf_counter() - t0,
+                history,
+                world,
+                _meta(corpus, data),
+            )
         yield row
     else:
         step = cfg.steps
@@ -252,10 +263,32 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
                 "elapsed_s": elapsed0 + time.perf_counter() - t0,
             }
         )
-        _save(out, net, opt, model_config, cfg, step, elapsed0 + time.perf_counter() - t0, history, world)
+        _save(
+            out,
+            net,
+            opt,
+            model_config,
+            cfg,
+            step,
+            elapsed0 + time.perf_counter() - t0,
+            history,
+            world,
+            _meta(corpus, data),
+        )
 
 
-def _save(out: Path, net, opt, model_config, cfg, step: int, elapsed: float, history: list, world: int) -> None:
+def _meta(corpus, data) -> dict:
+    return {
+        "code_names": list(corpus.code_names),
+        "expression_names": list(corpus.expression_names),
+        "data": str(data),
+        "corpus_meta": corpus.meta,
+    }
+
+
+def _save(
+    out: Path, net, opt, model_config, cfg, step: int, elapsed: float, history: list, world: int, meta: dict
+) -> None:
     state = {
         "step": step,
         "elapsed_s": elapsed,
@@ -263,7 +296,7 @@ def _save(out: Path, net, opt, model_config, cfg, step: int, elapsed: float, his
         "train": cfg.to_dict(),
         "world_size": world,
     }
-    checkpoint.save(out / checkpoint.CHECKPOINT_FILE, net, optimizer=opt, train_state=state)
+    checkpoint.save(out / checkpoint.CHECKPOINT_FILE, net, optimizer=opt, train_state=state, meta=meta)
     atomic_write_text(out / "history.json", json.dumps(history))
     try:
         plot_curves(history, out / "curves.png")

@@ -1,0 +1,105 @@
+"""The Python API for scripts (no Blender needed): load a detail model, encode maps, decode codes, sample.
+
+    from sdvae_addon.api import DetailModel
+    model = DetailModel.load("default")              # a shipped name, a .safetensors file or a training run folder
+    z = model.encode(map_mm)                         # (Z,) identity code of a (H, W) map in mm
+    old_smile = model.decode(z, {"mouthSmile_L": 0.8, "mouthSmile_R": 0.8}, age_years=70)   # (H, W) mm
+    z_new = model.sample(4, seed=0)                  # (4, Z) identities from the latent prior
+
+Expressions are a (E,) code over the face model's blendshape names (`model.expression_names`), a dict of
+name -> value, or a "name=value,..." string. Ages are in years (16-68 trained; outside extrapolates).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .errors import ShapeError
+
+
+@dataclasses.dataclass
+class DetailModel:
+    net: object  # SDVAE (torch, eval mode)
+    expression_names: tuple[str, ...]
+    prior: object | None  # GaussianMixturePrior
+    source: str
+
+    @classmethod
+    def load(cls, name_or_path="default", device: str = "cpu") -> DetailModel:
+        from .model import checkpoint
+
+        loaded = checkpoint.load(name_or_path, device=device)
+        names = tuple(loaded.meta.get("code_names") or ())
+        if len(names) != loaded.config.expressions:
+            names = tuple(f"e{k:02d}" for k in range(loaded.config.expressions))
+        return cls(loaded.model, names, loaded.prior, str(loaded.path))
+
+    @property
+    def latent(self) -> int:
+        return self.net.config.latent
+
+    @property
+    def size(self) -> int:
+        return self.net.config.size
+
+    def expression(self, spec) -> np.ndarray:
+        """(E,) float32 code from a code, a {name: value} dict or a "name=value,..." string."""
+        from .corpus.expressions import expression_code, parse_expression_arg
+
+        if spec is None:
+            return np.zeros(len(self.expression_names), np.float32)
+        if isinstance(spec, str):
+            return parse_expression_arg(spec, self.expression_names)
+        if isinstance(spec, dict):
+            return expression_code(spec, self.expression_names)
+        code = np.asarray(spec, np.float32)
+        if code.shape[-1] != len(self.expression_names):
+            raise ShapeError(f"expression code must have {len(self.expression_names)} entries, got {code.shape}")
+        return code
+
+    def encode(self, map_mm) -> np.ndarray:
+        """(H, W) -> (Z,) or (B, H, W) -> (B, Z): the posterior mean identity code of maps in mm."""
+        import torch
+
+        x = np.asarray(map_mm, np.float32)
+        single = x.ndim == 2
+        if single:
+            x = x[None]
+        if x.ndim != 3 or x.shape[1:] != (self.size, self.size):
+            raise ShapeError(f"maps must be ({self.size}, {self.size}) or (B, {self.size}, {self.size}), got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ShapeError("the map contains NaN or infinity")
+        with torch.no_grad():
+            mu, _ = self.net.encode(torch.from_numpy(x)[:, None])
+        out = mu.numpy()
+        return out[0] if single else out
+
+    def decode(self, z_id, expression=None, age_years: float | np.ndarray = 30.0) -> np.ndarray:
+        """Identity codes (Z,) or (B, Z), an expression, ages in years -> (H, W) or (B, H, W) mm."""
+        import torch
+
+        from .model.net import normalise_age
+
+        z = np.asarray(z_id, np.float32)
+        single = z.ndim == 1
+        z = np.atleast_2d(z)
+        if z.shape[1] != self.latent:
+            raise ShapeError(f"identity codes must have {self.latent} entries, got {z.shape[1]}")
+        code = np.array(np.broadcast_to(self.expression(expression), (len(z), len(self.expression_names))))
+        age = np.array(np.broadcast_to(np.asarray(age_years, np.float32), (len(z),)))
+        if not (np.isfinite(z).all() and np.isfinite(code).all() and np.isfinite(age).all()):
+            raise ShapeError("codes and ages must be finite numbers")
+        with torch.no_grad():
+            out = self.net.decode(
+                torch.from_numpy(z), torch.from_numpy(code), torch.from_numpy(normalise_age(age.astype(np.float32)))
+            )
+        maps = out[:, 0].numpy()
+        return maps[0] if single else maps
+
+    def sample(self, n: int = 1, seed: int = 0) -> np.ndarray:
+        """(n, Z) identity codes drawn from the latent prior (a standard normal if the model has none)."""
+        if self.prior is not None:
+            return self.prior.sample(n, seed)
+        return np.random.default_rng(seed).standard_normal((n, self.latent)).astype(np.float32)

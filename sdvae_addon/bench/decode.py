@@ -1,0 +1,152 @@
+"""`bench decode`: ms per 256² map at batch 1 for the decoder on torch (float32, bf16 autocast) and onnxruntime,
+its FLOPs, and each path's share of a matrix-multiply peak measured in the same run."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+TARGET_MS = 10
+MATMUL_N = 2048
+
+
+def time_path(fn: Callable[[], object], repeat: int, warmup: int = 3) -> float:
+    """Median wall time of `fn()` in ms over `repeat` calls, after `warmup` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(max(1, repeat)):
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1000.0)
+    return statistics.median(times)
+
+
+def _matmul_peaks(repeat: int) -> dict[str, float]:
+    """GFLOP/s of an N×N float32 matmul in torch and numpy, and bfloat16 in torch (AMX/AVX-512 BF16 where present)."""
+    import torch
+
+    n, flop = MATMUL_N, 2.0 * MATMUL_N**3
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a16, b16 = a.bfloat16(), b.bfloat16()
+    an, bn = a.numpy(), b.numpy()
+    reps = max(3, repeat // 2)
+    return {
+        "torch_fp32": flop / time_path(lambda: torch.mm(a, b), reps) / 1e6,
+        "numpy_fp32": flop / time_path(lambda: an @ bn, reps) / 1e6,
+        "torch_bf16": flop / time_path(lambda: torch.mm(a16, b16), reps) / 1e6,
+    }
+
+
+def _decoder_flops(decoder, args) -> int:
+    """FLOPs of one forward pass (convolutions and matmuls, 2 per multiply-add; norms and activations not counted)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        decoder(*args)
+    return int(counter.get_total_flops())
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _model():
+    from ..errors import CheckpointError
+    from ..model import checkpoint
+    from ..model.net import SDVAE, ModelConfig
+
+    try:
+        loaded = checkpoint.load("default")
+        if loaded.config.size == 256:
+            return loaded.model, f"default ({loaded.path})"
+        log.info("the default checkpoint is %d²; benchmarking a random 256² model", loaded.config.size)
+    except CheckpointError as e:
+        log.info("no default checkpoint (%s); benchmarking a randomly initialised model", e)
+    import torch
+
+    torch.manual_seed(0)
+    return SDVAE(ModelConfig()).eval(), "random (no checkpoint named 'default')"
+
+
+def _entry(ms: float, gflop: float, peak: float, **extra) -> dict:
+    gflops = gflop / (ms / 1000.0)
+    return {"median_ms": round(ms, 2), "gflops": round(gflops, 1), "fraction_of_peak": round(gflops / peak, 4), **extra}
+
+
+def run(repeat: int = 20) -> dict:
+    import torch
+
+    from ..model.onnx_decode import OrtDecoder, export_onnx
+
+    threads = os.cpu_count() or 1
+    model, which = _model()
+    cfg = model.config
+    rng = np.random.default_rng(0)
+    z = rng.standard_normal((1, cfg.latent)).astype(np.float32)
+    e = rng.uniform(0, 1, (1, cfg.expressions)).astype(np.float32)
+    a = np.zeros(1, np.float32)
+    args = tuple(torch.from_numpy(x) for x in (z, e, a))
+    decoder = model.decoder.float().eval()
+    gflop = _decoder_flops(decoder, args) / 1e9
+    paths: dict[str, dict] = {}
+    with _torch_threads(threads), torch.no_grad():
+        peaks = _matmul_peaks(repeat)
+        peak = max(peaks["torch_fp32"], peaks["numpy_fp32"])
+        paths["torch_fp32"] = _entry(time_path(lambda: decoder(*args), repeat), gflop, peak)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            ms = time_path(lambda: decoder(*args), repeat)
+        paths["torch_bf16"] = _entry(
+            ms, gflop, peak, fraction_of_bf16_peak=round(gflop / (ms / 1000.0) / peaks["torch_bf16"], 4)
+        )
+    sweep = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        onnx_path = export_onnx(model, Path(tmp) / "decoder.onnx")
+        ort = OrtDecoder(onnx_path, threads=threads)
+        reference = decoder(*args).detach().numpy()[:, 0]
+        max_diff_mm = float(np.abs(ort.decode(z, e, a) - reference).max())
+        paths["onnxruntime"] = _entry(
+            time_path(lambda: ort.decode(z, e, a), repeat), gflop, peak, max_abs_diff_vs_torch_mm=max_diff_mm
+        )
+        # Session options that matter on few cores: intra-op threads and spin-waiting (execution is sequential).
+        for n in sorted({1, 2, threads}):
+            for spin in (True, False):
+                dec = OrtDecoder(onnx_path, threads=n, allow_spinning=spin)
+                sweep[f"threads={n},spinning={int(spin)}"] = round(
+                    time_path(lambda d=dec: d.decode(z, e, a), repeat), 2
+                )
+        del ort, dec
+    best = min(sweep, key=sweep.get)
+    paths["onnxruntime_best"] = _entry(sweep[best], gflop, peak, options=best)
+    return {
+        "checkpoint": which,
+        "size": cfg.size,
+        "latent": cfg.latent,
+        "batch": 1,
+        "gflop_per_map": round(gflop, 3),
+        "matmul_peak_gflops": round(peak, 1),
+        "matmul_gflops": {k: round(v, 1) for k, v in peaks.items()} | {"n": MATMUL_N},
+        "paths": paths,
+        "onnxruntime_options_ms": sweep,
+        "threads": threads,
+        "target_ms": TARGET_MS,
+    }
