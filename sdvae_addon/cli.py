@@ -340,6 +340,27 @@ def cmd_prior(args) -> int:
     return 0
 
 
+def cmd_eval(args) -> int:
+    from .model.evaluate import evaluate
+
+    report = evaluate(
+        args.run,
+        args.data,
+        args.out,
+        sweep=args.sweep or (),
+        without=args.without,
+        latent_sizes=args.latent_sizes,
+        face_model=args.ict_facekit,
+    )
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        from .model.evaluate import markdown
+
+        print(markdown(report))
+    return 0
+
+
 def cmd_bench(args) -> int:
     import importlib
 
@@ -522,6 +543,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expression", default="", help="blendshape coefficients, e.g. jawOpen=0.5,mouthSmile_LR=0.8")
     p.add_argument("--out", required=True, help="MAP.exr or MAP.png")
     p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser(
+        "eval",
+        help="evaluate runs against PCA and bilinear baselines on held-out identities",
+        description="Reproduce the paper's Table 1 / Fig. 4 (test RMSE against latent size, RMSE "
+        "under noise), Table 2 (disentanglement with and without L_dis) and an age-"
+        "disentanglement score; writes OUT/eval.json, eval.md and eval.png.",
+    )
+    p.add_argument("--run", required=True, help="the main run (with L_dis)")
+    p.add_argument("--data", required=True, help="the corpus")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--sweep", nargs="*", help="runs at other latent sizes")
+    p.add_argument("--without", help="the ablation run trained without L_dis")
+    p.add_argument("--latent-sizes", type=int, nargs="*", help="baseline latent sizes (default: the runs' sizes)")
+    p.add_argument("--json", action="store_true", help="print eval.json")
+    p.add_argument("--ict-facekit", metavar="PATH", help="face model for the generator (age scores)")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
         "bench",

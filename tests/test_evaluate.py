@@ -1,0 +1,67 @@
+"""`eval` on tiny runs: the report's structure and figures that must hold whatever the training."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+
+def test_eval_report(ict_model, tmp_path):
+    from sdvae_addon.cli import main
+    from sdvae_addon.corpus.synth import SynthConfig, synthesize
+
+    synthesize(tmp_path / "corpus", SynthConfig(identities=10, seed=4, size=32, workers=1, misalign_px=0.0))
+    common = [
+        "--data",
+        str(tmp_path / "corpus"),
+        "--size",
+        "32",
+        "--steps",
+        "8",
+        "--batch",
+        "4",
+        "--val-every",
+        "8",
+        "--ckpt-every",
+        "8",
+    ]
+    assert main(["train", "--out", str(tmp_path / "with"), "--latent", "8", *common]) == 0
+    assert main(["train", "--out", str(tmp_path / "without"), "--latent", "8", "--no-disentangle", *common]) == 0
+    assert main(["train", "--out", str(tmp_path / "z4"), "--latent", "4", *common]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--run",
+                str(tmp_path / "with"),
+                "--data",
+                str(tmp_path / "corpus"),
+                "--out",
+                str(tmp_path / "report"),
+                "--sweep",
+                str(tmp_path / "z4"),
+                "--without",
+                str(tmp_path / "without"),
+            ]
+        )
+        == 0
+    )
+    r = json.loads((tmp_path / "report" / "eval.json").read_text())
+    assert set(r["rmse_test_mm"]) == {"sdvae", "pca", "bilinear"}
+    assert set(r["rmse_test_mm"]["pca"]) == {"4", "8"} == set(r["rmse_test_mm"]["sdvae"])
+    assert set(r["noise_rmse_mm"]) == {"sdvae", "pca", "bilinear"} and len(r["noise_rmse_mm"]["pca"]) == 3
+    assert set(r["disentangle"]) == {"with", "without"} and r["disentangle"]["with"]["mean_std_mm"] >= 0
+    assert r["age"]["with"]["spread_mm"] >= 0 and r["age"]["with"]["unchanged_rmse_mm"] > 0
+    assert r["budget"]["sdvae_8"]["samples"] == 32 and r["test_identities"] == 1
+    # PCA with more components explains the test maps at least as well; noise never helps.
+    assert r["rmse_test_mm"]["pca"]["8"] <= r["rmse_test_mm"]["pca"]["4"] + 1e-9
+    noise = r["noise_rmse_mm"]["pca"]
+    values = [noise[k] for k in sorted(noise, key=float)]
+    assert values == sorted(values)
+    assert (tmp_path / "report" / "eval.md").read_text().startswith("| test RMSE (mm) |")
+    assert (tmp_path / "report" / "eval.png").stat().st_size > 1000
+    assert np.isfinite(r["rmse_test_mm"]["bilinear"]["8"])
