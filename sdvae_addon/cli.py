@@ -91,276 +91,6 @@ def cmd_fetch(args) -> int:
     return 0
 
 
-def _progress_bar(desc: str, unit: str):
-    from tqdm import tqdm
-
-    bar = None
-
-    def update(done, total):
-        nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, initial=done, desc=desc, unit=unit, disable=None)
-        bar.update(done - bar.n)
-        if done >= total:
-            bar.close()
-
-    return update
-
-
-def cmd_synth(args) -> int:
-    if args.stats:
-        return _synth_stats(args)
-    if args.out is None or args.identities is None:
-        raise SdvaeError("synth needs --out DIR and --identities N (or --stats DIR to measure a corpus)")
-    from .corpus.synth import SynthConfig, synthesize
-
-    config = SynthConfig(
-        identities=args.identities,
-        seed=args.seed,
-        size=args.size,
-        misalign_px=args.misalign_px,
-        align=args.align,
-        workers=args.workers,
-        face_model=args.ict_facekit,
-    )
-    report = synthesize(args.out, config, progress=_progress_bar("identities", "id"))
-    out = {k: (str(v) if k == "path" else v) for k, v in vars(report).items()}
-    print(
-        json.dumps(out, indent=2)
-        if args.json
-        else f"{report.path}: {report.identities} identities ({report.generated} generated now), {report.maps} maps in "
-        f"{report.seconds:.1f} s = {report.maps_per_s:.0f} maps/s; misalignment "
-        f"{report.epe_before_px or 0:.2f} px -> {report.epe_after_px or 0:.3f} px after alignment"
-    )
-    return 0
-
-
-def _synth_stats(args) -> int:
-    import numpy as np
-
-    from .corpus.anatomy import uv_anatomy
-    from .corpus.stats import corpus_stats, format_stats
-    from .corpus.store import Corpus
-    from .facemodel.ict import load_ict
-
-    corpus = Corpus(args.stats)
-    anatomy = uv_anatomy(load_ict(args.ict_facekit), corpus.size)
-    idx = np.arange(len(corpus))
-    if args.max_maps and len(idx) > args.max_maps:  # whole identities, evenly spread
-        ids = np.unique(corpus.identity)
-        keep = ids[:: max(1, int(np.ceil(len(idx) / args.max_maps)))]
-        idx = idx[np.isin(corpus.identity, keep)]
-    stats = corpus_stats(
-        (corpus.map(int(i)) for i in idx),
-        anatomy.core_mask,
-        corpus.identity[idx],
-        corpus.expression[idx],
-        tuple(corpus.expression_names),
-    )
-    print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
-    return 0
-
-
-def cmd_synth_map(args) -> int:
-    import numpy as np
-
-    from .corpus.expressions import EXPRESSION_NAMES, expression_table, parse_expression_arg
-    from .corpus.generator import DetailGenerator
-    from .detail import mapio
-    from .facemodel.ict import load_ict
-
-    model = load_ict(args.ict_facekit)
-    gen = DetailGenerator(model, args.size)
-    ident = gen.identity(args.seed, args.identity)
-    code = np.zeros(model.num_expressions, np.float32)
-    if args.preset:
-        if args.preset not in EXPRESSION_NAMES:
-            raise SdvaeError(f"unknown preset {args.preset!r}: use one of {', '.join(EXPRESSION_NAMES)}")
-        code += expression_table(model.expression_names)[EXPRESSION_NAMES.index(args.preset)]
-    if args.expression:
-        code += parse_expression_arg(args.expression, model.expression_names)
-    age = ident.age if args.age is None else args.age
-    m = gen.render(ident, code, age)
-    if str(args.out).lower().endswith(".png"):
-        mapio.write_png16(args.out, m)
-    else:
-        mapio.write_exr(args.out, m)
-    print(
-        f"{args.out}: identity {args.identity} (seed {args.seed}) at {age:.1f} years, "
-        f"{int((code != 0).sum())} active blendshapes"
-    )
-    return 0
-
-
-def cmd_facescape(args) -> int:
-    from .corpus.facescape_import import import_facescape
-    from .facemodel.ict import load_ict
-
-    names = load_ict(args.ict_facekit).expression_names
-    report = import_facescape(
-        args.root,
-        args.info,
-        args.out,
-        names,
-        size=args.size,
-        crop=tuple(args.crop),
-        align=args.align,
-        progress=_progress_bar("subjects", "subject"),
-    )
-    print(
-        f"{args.out}: {report.subjects} subjects, {report.maps} maps ({report.skipped_expressions} expressions missing)"
-    )
-    return 0
-
-
-def cmd_train(args) -> int:
-    from .model.net import ModelConfig
-    from .model.train import TrainConfig, train
-
-    mcfg = ModelConfig(size=args.size, latent=args.latent)
-    tcfg = TrainConfig(
-        steps=args.steps,
-        minutes=args.minutes,
-        batch=args.batch,
-        lr=args.lr,
-        disentangle=args.disentangle,
-        bf16=args.bf16,
-        seed=args.seed,
-        val_every=args.val_every,
-        ckpt_every=args.ckpt_every,
-        anneal_steps=args.anneal_steps,
-    )
-    import torch
-    from tqdm import tqdm
-
-    if int(os.environ.get("RANK", "0")) == 0:
-        from .model.net import SDVAE
-
-        net = SDVAE(mcfg)
-        print(
-            f"SDVAE: {net.parameter_count() / 1e6:.2f} M parameters (encoder "
-            f"{net.parameter_count('encoder') / 1e6:.2f} M, decoder {net.parameter_count('decoder') / 1e6:.2f} M, "
-            f"discriminators {net.parameter_count('discriminators') / 1e6:.2f} M); torch {torch.__version__}, "
-            f"{'CUDA' if torch.cuda.is_available() else 'CPU'}",
-            file=sys.stderr,
-        )
-    bar = tqdm(total=args.steps, desc="train", unit="step", disable=None or int(os.environ.get("RANK", "0")) != 0)
-    last = None
-    for row in train(args.data, args.out, mcfg, tcfg, resume=args.resume):
-        if bar.n == 0 and row["step"] > 1:
-            bar.update(row["step"] - 1)
-        bar.update(1)
-        post = {"rec": f"{row['rec']:.3f}"}
-        if "val_rmse_mm" in row:
-            post["val_rmse_mm"] = f"{row['val_rmse_mm']:.4f}"
-        bar.set_postfix(post)
-        last = row
-    bar.close()
-    if last is not None and int(os.environ.get("RANK", "0")) == 0:
-        print(
-            json.dumps(last)
-            if args.json
-            else f"stopped at step {last['step']} ({last['samples']} samples, {last['elapsed_s'] / 60:.1f} min)"
-        )
-    return 0
-
-
-def cmd_encode(args) -> int:
-    from .api import DetailModel
-    from .detail import mapio
-    from .paths import atomic_write_text
-
-    model = DetailModel.load(args.run)
-    z = model.encode(mapio.read_map(args.map, size=model.size))
-    atomic_write_text(
-        args.out,
-        json.dumps(
-            {
-                "identity": [float(v) for v in z],
-                "latent": model.latent,
-                "checkpoint": model.source,
-                "map": str(args.map),
-            },
-            indent=1,
-        ),
-    )
-    print(f"{args.out}: identity code ({model.latent} values) of {args.map}")
-    return 0
-
-
-def cmd_generate(args) -> int:
-    import numpy as np
-
-    from .api import DetailModel
-    from .detail import mapio
-    from .errors import InputFileError
-
-    model = DetailModel.load(args.run)
-    if args.codes:
-        try:
-            z = np.asarray(json.loads(open(args.codes).read())["identity"], np.float32)
-        except (OSError, KeyError, ValueError, TypeError) as e:
-            raise InputFileError(f"{args.codes}: cannot read an identity code ({e}); write one with `encode`") from None
-    else:
-        z = model.sample(1, args.seed)[0]
-    m = model.decode(z, args.expression, args.age)
-    if str(args.out).lower().endswith(".png"):
-        mapio.write_png16(args.out, m)
-    else:
-        mapio.write_exr(args.out, m)
-    note = " (extrapolated: outside the trained 16-68)" if not 16 <= args.age <= 68 else ""
-    print(f"{args.out}: {m.shape[0]}x{m.shape[1]} map at {args.age:g} years{note}, std {float(m.std()):.3f} mm")
-    return 0
-
-
-def cmd_prior(args) -> int:
-    import numpy as np
-
-    from .corpus.store import Corpus
-    from .model import checkpoint
-    from .model.prior import fit_gmm
-
-    loaded = checkpoint.load(args.run, with_optimizer=True)
-    corpus = Corpus(args.data)
-    rows = corpus.indices("train")
-    import torch
-
-    codes = []
-    with torch.no_grad():
-        for k in range(0, len(rows), 64):
-            x = torch.from_numpy(corpus.maps(rows[k : k + 64])).float()[:, None]
-            codes.append(loaded.model.encode(x)[0].numpy())
-    prior = fit_gmm(np.concatenate(codes), components=args.components, seed=args.seed)
-    opt = torch.optim.Adam(loaded.model.parameters())
-    opt.load_state_dict(loaded.optimizer_state)
-    checkpoint.save(
-        loaded.path, loaded.model, optimizer=opt, train_state=loaded.train_state, prior=prior, meta=loaded.meta
-    )
-    print(f"{loaded.path}: Gaussian mixture prior ({args.components} components) over {len(rows)} training codes")
-    return 0
-
-
-def cmd_eval(args) -> int:
-    from .model.evaluate import evaluate
-
-    report = evaluate(
-        args.run,
-        args.data,
-        args.out,
-        sweep=args.sweep or (),
-        without=args.without,
-        latent_sizes=args.latent_sizes,
-        face_model=args.ict_facekit,
-    )
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        from .model.evaluate import markdown
-
-        print(markdown(report))
-    return 0
-
-
 def cmd_bench(args) -> int:
     import importlib
 
@@ -372,6 +102,28 @@ def cmd_bench(args) -> int:
         for k, v in result.items():
             print(f"{k:36s} {v}")
     return 0
+
+
+def _corpus(name: str):
+    """A command in corpus/commands.py, imported only when it runs (the CLI starts fast)."""
+
+    def run(args):
+        from .corpus import commands
+
+        return getattr(commands, name)(args)
+
+    return run
+
+
+def _model(name: str):
+    """A command in model/commands.py (imports torch when it runs)."""
+
+    def run(args):
+        from .model import commands
+
+        return getattr(commands, name)(args)
+
+    return run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -424,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-maps", type=int, default=0, help="with --stats: use at most this many maps (0: all)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive (default: the search order)")
-    p.set_defaults(func=cmd_synth)
+    p.set_defaults(func=_corpus("cmd_synth"))
 
     p = sub.add_parser(
         "synth-map",
@@ -441,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=256, help="map size in texels (default 256)")
     p.add_argument("--out", required=True, help="output map (.exr or .png)")
     p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive")
-    p.set_defaults(func=cmd_synth_map)
+    p.set_defaults(func=_corpus("cmd_synth_map"))
 
     p = sub.add_parser(
         "facescape",
@@ -472,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="align expressions to neutral with DIS optical flow (default on)",
     )
     p.add_argument("--ict-facekit", metavar="PATH", help="face model whose 53 blendshape names code expressions")
-    p.set_defaults(func=cmd_facescape)
+    p.set_defaults(func=_corpus("cmd_facescape"))
 
     p = sub.add_parser(
         "train",
@@ -503,7 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--json", action="store_true", help="print the last statistics as JSON")
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=_model("cmd_train"))
 
     p = sub.add_parser(
         "prior",
@@ -516,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="the corpus the run was trained on")
     p.add_argument("--components", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=cmd_prior)
+    p.set_defaults(func=_model("cmd_prior"))
 
     p = sub.add_parser(
         "encode",
@@ -526,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map", help="displacement map in mm (EXR, or 16-bit PNG in FaceScape's convention)")
     p.add_argument("--run", default="default", help="checkpoint: a name ('default'), file or run folder")
     p.add_argument("--out", required=True, help="CODES.json")
-    p.set_defaults(func=cmd_encode)
+    p.set_defaults(func=_model("cmd_encode"))
 
     p = sub.add_parser(
         "generate",
@@ -542,7 +294,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--age", type=float, default=30.0, help="age in years (default 30)")
     p.add_argument("--expression", default="", help="blendshape coefficients, e.g. jawOpen=0.5,mouthSmile_LR=0.8")
     p.add_argument("--out", required=True, help="MAP.exr or MAP.png")
-    p.set_defaults(func=cmd_generate)
+    p.set_defaults(func=_model("cmd_generate"))
+
+    p = sub.add_parser(
+        "export",
+        help="write a run as a shippable checkpoint (+ ONNX decoder) under a name",
+        description="Write RUN's weights (float16 unless --no-half), prior and configuration as NAME.safetensors, "
+        "and its decoder as NAME.decoder.onnx (decoding without torch), into the package's checkpoints folder "
+        "(loadable by NAME) or --out.",
+    )
+    p.add_argument("--run", required=True, help="run folder or checkpoint")
+    p.add_argument("--name", default="default", help="checkpoint name (default: default)")
+    p.add_argument("--out", help="folder (default: the package's checkpoints folder)")
+    p.add_argument("--half", action=argparse.BooleanOptionalAction, default=True, help="store float16 weights")
+    p.set_defaults(func=_model("cmd_export"))
 
     p = sub.add_parser(
         "eval",
@@ -559,12 +324,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latent-sizes", type=int, nargs="*", help="baseline latent sizes (default: the runs' sizes)")
     p.add_argument("--json", action="store_true", help="print eval.json")
     p.add_argument("--ict-facekit", metavar="PATH", help="face model for the generator (age scores)")
-    p.set_defaults(func=cmd_eval)
+    p.set_defaults(func=_model("cmd_eval"))
 
     p = sub.add_parser(
         "bench",
         help="measure and print figures (medians)",
-        description="facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "
+        description="decode: median ms per 256² map at batch 1 through torch and onnxruntime, and GFLOP/s against a "
+        "matmul peak. facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "
         "detail composition, numpy and torch. synth: corpus generation in maps/s (24 "
         "identities, 2 workers, alignment included) and the time of its parts. Medians "
         "over --repeat runs.",

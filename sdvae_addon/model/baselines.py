@@ -82,14 +82,12 @@ def _row_chunks(n: int, width: int):
         yield slice(start, min(n, start + step))
 
 
-def _require_finite(chunk: np.ndarray, first: int, what: str) -> None:
+def _require_finite(chunk: np.ndarray, first: int, what: str, values: str = "pixels inside the mask") -> None:
     """ShapeError naming the first non-finite row of `chunk` (rows numbered from `first`)."""
     if chunk.dtype.kind == "f" and not np.isfinite(chunk).all():
         row = first + int(np.flatnonzero(~np.isfinite(chunk).reshape(len(chunk), -1).all(axis=1))[0])
-        raise ShapeError(
-            f"{what} {row} has NaN or infinite pixels inside the mask; expected finite millimetres: "
-            "fix them (np.nan_to_num) or leave them out of the mask"
-        )
+        hint = "leave them out of the mask" if "mask" in values else "pass finite numbers"
+        raise ShapeError(f"{what} {row} has NaN or infinite {values}; fix them (np.nan_to_num) or {hint}")
 
 
 def _flat(a: np.ndarray, lead: int) -> np.ndarray:
@@ -97,9 +95,9 @@ def _flat(a: np.ndarray, lead: int) -> np.ndarray:
     return a.reshape(lead, -1)
 
 
-def _finite_rows(x2: np.ndarray, pix, what: str) -> None:
+def _finite_rows(x2: np.ndarray, pix, what: str, values: str = "pixels inside the mask") -> None:
     for r in _row_chunks(len(x2), x2.shape[1]):
-        _require_finite(x2[r][:, pix], r.start, what)
+        _require_finite(x2[r][:, pix], r.start, what, values)
 
 
 def _flip_rows(v: np.ndarray) -> np.ndarray:
@@ -145,7 +143,7 @@ class PCABaseline:
         mask=None,
         *,
         solver: Literal["auto", "exact", "randomized"] = "auto",
-        n_iter: int = 4,
+        n_iter: int | Literal["auto"] = "auto",
         seed: int = 0,
     ) -> PCABaseline:
         """Fit on maps (N, H, W) mm, optionally over the pixels where `mask` (H, W) bool is True.
@@ -153,12 +151,13 @@ class PCABaseline:
         Solvers. "exact" eigendecomposes the Gram matrix of the centred data on its smaller side (N×N or P_m×P_m,
         float64, accumulated in chunks, so memory stays O(min(N, P_m)²)); it matches a full SVD to rounding.
         "randomized" is Halko et al.'s randomized SVD (`sklearn.utils.extmath.randomized_svd`, `OVERSAMPLES` extra
-        directions, `n_iter` power iterations, seeded by `seed`) on one float32 copy of the centred data: for
-        N=12,000, P=65,536, Z=256 it costs 2·(n_iter + 1) passes of (N×P)·(P×266) products — about a minute and a
-        half on 2 cores with n_iter=4, sklearn's own choice when Z is not small against min(N, P) — where the
-        exact Gram route would cost N·P·N. "auto" is exact when min(N, P_m) <= EXACT_MAX_SIDE, else randomized.
-        The randomized result is deterministic for a given seed; with 4 power iterations its reconstruction error
-        is within a fraction of a percent of the exact one on data with decaying spectra (detail maps).
+        directions, `n_iter` power iterations, seeded by `seed`) on one float32 copy of the centred data. It costs
+        2·(n_iter + 1) products of the (N, P_m) data with a (P_m, Z + 10) block, where the exact Gram route would
+        cost N·P_m·min(N, P_m): N=12,000, P=65,536, Z=256 took 62 s on 2 cores with "auto" (sklearn's rule: 7
+        iterations when Z < min(N, P_m) / 10, else 4) and 61 s with n_iter=4, peak memory 2× the input. On a synthetic
+        3000×4096 set with a 1/k spectrum its reconstruction error exceeded the exact one by 0.2 % (7 iterations),
+        0.5 % (4) and 1 % (2). "auto" is exact when min(N, P_m) <= EXACT_MAX_SIDE, else randomized; the seed makes
+        the randomized result reproducible.
         Raises ShapeError for a bad shape, NaN/inf inside the mask or latent > min(N - 1, P_m).
         """
         a = _maps(maps, 3, "(N, H, W)")
@@ -235,7 +234,7 @@ class PCABaseline:
                 f"codes must be (N, Z) = (N, {self.latent}) real numbers, got {z.dtype} of shape {z.shape}; "
                 "pass the output of encode()"
             )
-        _finite_rows(z, slice(None), "code")
+        _finite_rows(z, slice(None), "code", "values")
         pix, pm = self._pix(), len(self.mean_mm)
         out = np.zeros((len(z), self.shape[0] * self.shape[1]), np.float32)
         for r in _row_chunks(len(z), pm):
@@ -435,7 +434,7 @@ class BilinearBaseline:
                 f"decode needs identity_weights (N, {r_id}) and expression_weights (N, {r_exp}), got "
                 f"{wi.shape} and {we.shape}; use expression_weights() for the training expressions"
             )
-        _finite_rows(np.concatenate([wi, we], axis=1), slice(None), "weight row")
+        _finite_rows(np.concatenate([wi, we], axis=1), slice(None), "weight row", "values")
         pix, flat = self._pix(), self.core.reshape(r_id * r_exp, -1)
         out = np.zeros((len(wi), self.shape[0] * self.shape[1]), np.float32)
         for r in _row_chunks(len(wi), flat.shape[1]):
@@ -516,7 +515,7 @@ def per_map_rmse(pred, target, mask=None) -> np.ndarray:
     sq = np.empty(lead)
     for r in _row_chunks(lead, p2.shape[1]):
         d = p2[r][:, pix].astype(np.float64) - t2[r][:, pix]
-        _require_finite(d, r.start, "pred - target of map")
+        _require_finite(d, r.start, "pred - target of map", "values inside the mask")
         sq[r] = np.einsum("np,np->n", d, d)
     return np.sqrt(sq / pm).reshape(p.shape[:-2])
 

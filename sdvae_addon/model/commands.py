@@ -1,0 +1,178 @@
+"""The model commands of `python -m sdvae_addon`: train, prior, export, eval, encode, generate."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def cmd_train(args) -> int:
+    from ..model.net import ModelConfig
+    from ..model.train import TrainConfig, train
+
+    mcfg = ModelConfig(size=args.size, latent=args.latent)
+    tcfg = TrainConfig(
+        steps=args.steps,
+        minutes=args.minutes,
+        batch=args.batch,
+        lr=args.lr,
+        disentangle=args.disentangle,
+        bf16=args.bf16,
+        seed=args.seed,
+        val_every=args.val_every,
+        ckpt_every=args.ckpt_every,
+        anneal_steps=args.anneal_steps,
+    )
+    import torch
+    from tqdm import tqdm
+
+    if int(os.environ.get("RANK", "0")) == 0:
+        from ..model.net import SDVAE
+
+        net = SDVAE(mcfg)
+        print(
+            f"SDVAE: {net.parameter_count() / 1e6:.2f} M parameters (encoder "
+            f"{net.parameter_count('encoder') / 1e6:.2f} M, decoder {net.parameter_count('decoder') / 1e6:.2f} M, "
+            f"discriminators {net.parameter_count('discriminators') / 1e6:.2f} M); torch {torch.__version__}, "
+            f"{'CUDA' if torch.cuda.is_available() else 'CPU'}",
+            file=sys.stderr,
+        )
+    bar = tqdm(total=args.steps, desc="train", unit="step", disable=None or int(os.environ.get("RANK", "0")) != 0)
+    last = None
+    for row in train(args.data, args.out, mcfg, tcfg, resume=args.resume):
+        if bar.n == 0 and row["step"] > 1:
+            bar.update(row["step"] - 1)
+        bar.update(1)
+        post = {"rec": f"{row['rec']:.3f}"}
+        if "val_rmse_mm" in row:
+            post["val_rmse_mm"] = f"{row['val_rmse_mm']:.4f}"
+        bar.set_postfix(post)
+        last = row
+    bar.close()
+    if last is not None and int(os.environ.get("RANK", "0")) == 0:
+        print(
+            json.dumps(last)
+            if args.json
+            else f"stopped at step {last['step']} ({last['samples']} samples, {last['elapsed_s'] / 60:.1f} min)"
+        )
+    return 0
+
+
+def cmd_encode(args) -> int:
+    from ..api import DetailModel
+    from ..detail import mapio
+    from ..paths import atomic_write_text
+
+    model = DetailModel.load(args.run)
+    z = model.encode(mapio.read_map(args.map, size=model.size))
+    atomic_write_text(
+        args.out,
+        json.dumps(
+            {
+                "identity": [float(v) for v in z],
+                "latent": model.latent,
+                "checkpoint": model.source,
+                "map": str(args.map),
+            },
+            indent=1,
+        ),
+    )
+    print(f"{args.out}: identity code ({model.latent} values) of {args.map}")
+    return 0
+
+
+def cmd_generate(args) -> int:
+    import numpy as np
+
+    from ..api import DetailModel
+    from ..detail import mapio
+    from ..errors import InputFileError
+
+    model = DetailModel.load(args.run)
+    if args.codes:
+        try:
+            z = np.asarray(json.loads(open(args.codes).read())["identity"], np.float32)
+        except (OSError, KeyError, ValueError, TypeError) as e:
+            raise InputFileError(f"{args.codes}: cannot read an identity code ({e}); write one with `encode`") from None
+    else:
+        z = model.sample(1, args.seed)[0]
+    m = model.decode(z, args.expression, args.age)
+    if str(args.out).lower().endswith(".png"):
+        mapio.write_png16(args.out, m)
+    else:
+        mapio.write_exr(args.out, m)
+    note = " (extrapolated: outside the trained 16-68)" if not 16 <= args.age <= 68 else ""
+    print(f"{args.out}: {m.shape[0]}x{m.shape[1]} map at {args.age:g} years{note}, std {float(m.std()):.3f} mm")
+    return 0
+
+
+def cmd_prior(args) -> int:
+    import numpy as np
+
+    from ..corpus.store import Corpus
+    from ..model import checkpoint
+    from ..model.prior import fit_gmm
+
+    loaded = checkpoint.load(args.run, with_optimizer=True)
+    corpus = Corpus(args.data)
+    rows = corpus.indices("train")
+    import torch
+
+    codes = []
+    with torch.no_grad():
+        for k in range(0, len(rows), 64):
+            x = torch.from_numpy(corpus.maps(rows[k : k + 64])).float()[:, None]
+            codes.append(loaded.model.encode(x)[0].numpy())
+    prior = fit_gmm(np.concatenate(codes), components=args.components, seed=args.seed)
+    opt = torch.optim.Adam(loaded.model.parameters())
+    opt.load_state_dict(loaded.optimizer_state)
+    checkpoint.save(
+        loaded.path, loaded.model, optimizer=opt, train_state=loaded.train_state, prior=prior, meta=loaded.meta
+    )
+    print(f"{loaded.path}: Gaussian mixture prior ({args.components} components) over {len(rows)} training codes")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from ..model import checkpoint
+    from ..model.onnx_decode import export_onnx
+
+    loaded = checkpoint.load(args.run)
+    out_dir = checkpoint.PACKAGE_CHECKPOINTS if args.out is None else Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta = dict(loaded.meta, exported_from=str(loaded.path), train_budget=loaded.train_state)
+    st = checkpoint.save(
+        out_dir / f"{args.name}.safetensors",
+        loaded.model,
+        prior=loaded.prior,
+        half=args.half,
+        train_state={"step": loaded.train_state.get("step", 0)},
+        meta=meta,
+    )
+    onnx = export_onnx(loaded.model, out_dir / f"{args.name}.decoder.onnx", part="decoder")
+    for p in (st, onnx):
+        print(f"{p} ({p.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from ..model.evaluate import evaluate
+
+    report = evaluate(
+        args.run,
+        args.data,
+        args.out,
+        sweep=args.sweep or (),
+        without=args.without,
+        latent_sizes=args.latent_sizes,
+        face_model=args.ict_facekit,
+    )
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        from ..model.evaluate import markdown
+
+        print(markdown(report))
+    return 0
