@@ -25,8 +25,12 @@ from .wrinkles import Furrow, band_noise, bumps, draw_furrows, oriented_noise, p
 
 AGE_MIN, AGE_MAX = 16.0, 68.0
 STATIC_GROUPS = 4
-GLOBAL_GAIN = 2.6  # dynamic wrinkles' share; with OUTPUT_SCALE calibrated against real FaceScape statistics
-OUTPUT_SCALE = 1.3  # (`synth --stats`, README: "Corpus statistics")
+GLOBAL_GAIN = 1.3  # dynamic wrinkles' share; with OUTPUT_SCALE calibrated against real FaceScape statistics
+OUTPUT_SCALE = 2.6  # (`synth --stats`, README: "Corpus statistics")
+TEXTURE_SCALE = 0.4  # pores, papules, fine relief: incompressible per-identity noise (small at 256²)
+STRUCTURE_SCALE = 4.0  # eyelid, lip and alar creases
+STATIC_SCALE = 0.6  # randomly placed fine lines (onset-age groups)
+PERSIST = (0.5, 0.9)  # share of each dynamic family kept at rest in old age
 
 
 def age_factor(age: float) -> float:
@@ -99,17 +103,18 @@ class DetailGenerator:
                 layer = layer * self._side[family[-1]]
             layers.append(layer)
             gains.append(skin * rng.lognormal(0.0, 0.3))
-            persist.append(rng.uniform(0.2, 0.6))
+            persist.append(rng.uniform(*PERSIST))
         static, onsets = self._static_lines(rng)
         # Skin texture: pores, fine relief and mid-frequency relief, stronger on the nose, cheeks and brows.
         rough = float(rng.lognormal(0.0, 0.1))
-        pore = pores(rng, self._pore_density * rng.uniform(0.6, 0.9), rng.uniform(0.09, 0.12))
-        pore -= pores(rng, np.full_like(self._pore_density, 0.09), rng.uniform(0.1, 0.14))  # papules, follicles
-        pore += band_noise(rng, self.size, 0.7) * rng.uniform(0.02, 0.026)
-        pore += band_noise(rng, self.size, 1.8) * rng.uniform(0.016, 0.022)
-        pore += self._brow_hair * band_noise(rng, self.size, 0.6) * rng.uniform(0.05, 0.09)
+        t = TEXTURE_SCALE
+        pore = pores(rng, self._pore_density * rng.uniform(0.6, 0.9), rng.uniform(0.09, 0.12) * t)
+        pore -= pores(rng, np.full_like(self._pore_density, 0.09), rng.uniform(0.1, 0.14) * t)  # papules
+        pore += band_noise(rng, self.size, 0.7) * rng.uniform(0.02, 0.026) * t
+        pore += band_noise(rng, self.size, 1.8) * rng.uniform(0.016, 0.022) * t
+        pore += self._brow_hair * band_noise(rng, self.size, 0.6) * rng.uniform(0.05, 0.09) * t
         pore = pore * self._texture_amp * rough
-        pore += self._structures(rng)
+        pore += self._structures(rng) * STRUCTURE_SCALE
         moles = self._moles(rng)
         guide = self._guide(rng, pore, moles)
         return Identity(
@@ -149,11 +154,11 @@ class DetailGenerator:
                         pts.astype(np.float32), depth.astype(np.float32), np.full(n, rng.uniform(0.55, 0.8), np.float32)
                     )
                 )
-            groups.append(draw_furrows(self.size, furrows))
+            groups.append(draw_furrows(self.size, furrows) * STATIC_SCALE)
         # Microrelief along the Langer lines: half of it from youth everywhere (group 0), the other half appearing
         # region by region with the later groups (a smooth random partition of the face).
         relief = oriented_noise(rng, self._langer + rng.normal(0, 0.15), rng.uniform(1.6, 2.6), 0.6)
-        relief *= rng.uniform(0.03, 0.04) * 1.6
+        relief *= rng.uniform(0.03, 0.04) * 1.6 * TEXTURE_SCALE
         logits = np.stack([band_noise(rng, self.size, 16.0) for _ in range(STATIC_GROUPS)]) * 2.0
         share = np.exp(logits - logits.max(0))
         share /= share.sum(0)
