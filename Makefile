@@ -13,7 +13,9 @@ ICT_ARCHIVE ?= $(wildcard ../shared/assets/ict-facekit/FaceXModel.tar.xz)
 
 CORPUS ?= data/corpus
 
-.PHONY: venv build test demo facemodel corpus clean lint
+RUN ?= runs/default
+
+.PHONY: venv build test demo facemodel corpus default-checkpoint clean lint
 
 venv: $(STAMP)
 
@@ -38,6 +40,12 @@ demo: $(ZIP) facemodel
 
 corpus: $(STAMP) facemodel
 	$(PY) -m sdvae_addon synth --out $(CORPUS) --identities 605 --seed 0
+
+# The default checkpoint's recipe: 85 minutes of training on this 2-core CPU, the prior, the shipped export.
+default-checkpoint: $(STAMP)
+	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --minutes 85
+	$(PY) -m sdvae_addon prior --run $(RUN) --data $(CORPUS)
+	$(PY) -m sdvae_addon export --run $(RUN) --name default
 
 lint: $(STAMP)
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .

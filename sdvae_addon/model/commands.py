@@ -151,7 +151,8 @@ def cmd_export(args) -> int:
         train_state={"step": loaded.train_state.get("step", 0)},
         meta=meta,
     )
-    onnx = export_onnx(loaded.model, out_dir / f"{args.name}.decoder.onnx", part="decoder")
+    # Export the decoder from the weights as shipped (float16-rounded), so both paths decode the same maps.
+    onnx = export_onnx(checkpoint.load(st).model, out_dir / f"{args.name}.decoder.onnx", part="decoder")
     for p in (st, onnx):
         print(f"{p} ({p.stat().st_size / 1e6:.1f} MB)")
     return 0
