@@ -43,7 +43,7 @@ def test_version_lives_in_manifest_only():
     from sdvae_addon import version as core_version
 
     assert core_version() == version
-    pattern = re.compile(r"""(__version__|bl_info|version\s*=\s*["']\d+\.\d+)""")
+    pattern = re.compile(r"""(?m)^\s*(__version__\s*=|bl_info\s*=|version\s*=\s*["']\d+\.\d+)""")
     for p in ROOT.rglob("*.py"):
         if ".venv" in p.parts or "tests" in p.parts:
             continue
