@@ -26,7 +26,22 @@ def extension_cli():
     return importlib.import_module("bl_pkg.bl_extension_cli")
 
 
+def export_default_onnx() -> None:
+    """The shipped ONNX decoder is derived from the default checkpoint at build time (not kept in git), so Blender
+    decodes through onnxruntime without torch."""
+    ckpt = ROOT / "sdvae_addon" / "checkpoints" / "default.safetensors"
+    onnx = ckpt.with_name("default.decoder.onnx")
+    if not ckpt.exists() or (onnx.exists() and onnx.stat().st_mtime >= ckpt.stat().st_mtime):
+        return
+    sys.path.insert(0, str(ROOT))
+    from sdvae_addon.model import checkpoint
+    from sdvae_addon.model.onnx_decode import export_onnx
+
+    export_onnx(checkpoint.load(ckpt).model, onnx, part="decoder")
+
+
 def build(output_dir: Path) -> Path:
+    export_default_onnx()
     cli = extension_cli()
     output_dir.mkdir(parents=True, exist_ok=True)
     manifest = tomllib.loads((ROOT / "blender_manifest.toml").read_text())

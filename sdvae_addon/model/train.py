@@ -209,6 +209,21 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
             ),
         )
     t0 = time.perf_counter()
+
+    def save(at_step: int) -> None:
+        _save(
+            out,
+            net,
+            opt,
+            model_config,
+            cfg,
+            at_step,
+            elapsed0 + time.perf_counter() - t0,
+            history,
+            world,
+            _meta(corpus, data),
+        )
+
     net.train()
     step = start
     for step in range(start, cfg.steps):
@@ -237,18 +252,7 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
         if rank == 0:
             history.append(row)
         if rank == 0 and (done % cfg.ckpt_every == 0 or done == cfg.steps):
-            _save(
-                out,
-                net,
-                opt,
-                model_config,
-                cfg,
-                done,
-                elapsed0 + time.perf_counter() - t0,
-                history,
-                world,
-                _meta(corpus, data),
-            )
+            save(done)
         yield row
     else:
         step = cfg.steps
@@ -263,18 +267,7 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
                 "elapsed_s": elapsed0 + time.perf_counter() - t0,
             }
         )
-        _save(
-            out,
-            net,
-            opt,
-            model_config,
-            cfg,
-            step,
-            elapsed0 + time.perf_counter() - t0,
-            history,
-            world,
-            _meta(corpus, data),
-        )
+        save(step)
 
 
 def _meta(corpus, data) -> dict:
