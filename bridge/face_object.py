@@ -156,8 +156,10 @@ def new_detail_image(name: str, size: int) -> bpy.types.Image:
     return img
 
 
-def write_map(img: bpy.types.Image, map_mm: np.ndarray) -> None:
-    """Write a (H, W) map in mm (row 0 = v 0) into a detail image and tag it so the Displace modifier re-reads it."""
+def write_map(img: bpy.types.Image, map_mm: np.ndarray, pack: bool = True) -> None:
+    """Write a (H, W) map in mm (row 0 = v 0) into a detail image and tag it so the Displace modifier re-reads it.
+
+    `pack=False` for live updates: packing encodes an EXR each time; the save_pre handler packs before saving."""
     map_mm = np.asarray(map_mm, dtype=np.float32)
     h, w = img.size[1], img.size[0]
     if map_mm.shape != (h, w):
@@ -172,7 +174,8 @@ def write_map(img: bpy.types.Image, map_mm: np.ndarray) -> None:
     rgba[..., :3] = map_mm[..., None]
     rgba[..., 3] = 1.0
     img.pixels.foreach_set(rgba.ravel())
-    img.pack()  # float images pack as OpenEXR; pixels edited after pack() are not saved, so pack on every write
+    if pack:
+        img.pack()  # float images pack as OpenEXR; pixels edited after pack() are not saved
     img.update_tag()
 
 

@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import BoolProperty, CollectionProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 ADDON_PACKAGE = __package__.rpartition(".")[0]  # bl_ext.<repo>.sdvae: never hard-coded
 
@@ -22,6 +29,33 @@ def _update_strength(self, context):
     set_strength(self.id_data, self.detail_strength)
 
 
+def _update_detail(self, context):
+    """Age, identity or checkpoint changed: re-decode now (one decode; unchanged states decode nothing)."""
+    from . import live
+
+    ob = self.id_data
+    if ob is not None and live.is_live(ob):
+        try:
+            live.refresh(ob)
+        except Exception as e:  # an update callback must not raise into the UI; the panel shows the error
+            live._ERRORS[ob.session_uid] = str(e)
+
+
+def _update_live(self, context):
+    from . import live
+
+    ob = self.id_data
+    if ob is not None and self.live:
+        live.refresh(ob, force=True)
+
+
+def _update_scene_live(self, context):
+    from . import live
+
+    if self.sdvae_live_details:
+        live.refresh_scene(self, force=True)
+
+
 class SDVAE_PG_float(bpy.types.PropertyGroup):
     """One latent coordinate (a collection keeps codes of any length; vector properties stop at 32)."""
 
@@ -32,7 +66,20 @@ class SDVAE_PG_object(bpy.types.PropertyGroup):
     is_face: BoolProperty(name="SDVAE face", description="This object was made by Add SDVAE Face", default=False)
     model_id: StringProperty(name="Face model", description="The large-scale face model the mesh comes from")
     checkpoint: StringProperty(
-        name="Detail model", description="Name or path of the SDVAE checkpoint", default="default"
+        name="Detail model",
+        description="Name or path of the SDVAE checkpoint",
+        default="default",
+        update=_update_detail,
+    )
+    live: BoolProperty(
+        name="Live Details",
+        description="Re-decode the detail map whenever age, shape keys or identity change (playback, renders)",
+        default=True,
+        update=_update_live,
+    )
+    seed: IntProperty(name="Seed", description="Seed of the identity drawn from the latent prior", default=0, min=0)
+    controller: PointerProperty(
+        type=bpy.types.Object, name="Controls", description="The control rig whose properties drive this face"
     )
     age_years: FloatProperty(
         name="Age",
@@ -42,8 +89,7 @@ class SDVAE_PG_object(bpy.types.PropertyGroup):
         max=110.0,
         soft_min=10.0,
         soft_max=90.0,
-        subtype="TIME_ABSOLUTE",
-        unit="NONE",
+        update=_update_detail,
     )
     identity_code: CollectionProperty(
         type=SDVAE_PG_float, name="Identity code", description="The SDVAE identity latent code of this face"
@@ -94,6 +140,9 @@ class SDVAE_AddonPreferences(bpy.types.AddonPreferences):
         row = layout.row()
         row.operator("sdvae.get_face_model", text="Install from Archive...", icon="FILE_ARCHIVE")
         row.operator("sdvae.get_face_model", text="Download", icon="URL").download = True
+        from .dependencies import draw_dependencies
+
+        draw_dependencies(layout)
 
 
 classes = (SDVAE_PG_float, SDVAE_PG_object, SDVAE_AddonPreferences)
@@ -101,9 +150,16 @@ classes = (SDVAE_PG_float, SDVAE_PG_object, SDVAE_AddonPreferences)
 
 def register_props():
     bpy.types.Object.sdvae = PointerProperty(type=SDVAE_PG_object)
+    bpy.types.Scene.sdvae_live_details = BoolProperty(
+        name="Live Details",
+        description="Update the detail maps of SDVAE faces on frame changes and edits (off: maps stay as they are)",
+        default=True,
+        update=_update_scene_live,
+    )
 
 
 def unregister_props():
+    del bpy.types.Scene.sdvae_live_details
     del bpy.types.Object.sdvae
 
 

@@ -1,16 +1,26 @@
-"""The 3D view sidebar tab "SDVAE" and the Add > Mesh entry."""
+"""The 3D view sidebar tab "SDVAE" (Face, Identity, Age & Expression, Animation, Bake) and the Add > Mesh entry."""
 
 from __future__ import annotations
 
 import bpy
 
+AGE_MIN_TRAINED, AGE_MAX_TRAINED = 16.0, 68.0
 
-class VIEW3D_PT_sdvae_face(bpy.types.Panel):
-    bl_idname = "VIEW3D_PT_sdvae_face"
-    bl_label = "Face"
+
+def _face(context):
+    ob = context.active_object
+    return ob if ob is not None and ob.type == "MESH" and ob.sdvae.is_face else None
+
+
+class _SDVAEPanel:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "SDVAE"
+
+
+class VIEW3D_PT_sdvae_face(_SDVAEPanel, bpy.types.Panel):
+    bl_idname = "VIEW3D_PT_sdvae_face"
+    bl_label = "Face"
 
     def draw(self, context):
         from ..bridge.assets import face_model_status
@@ -24,8 +34,8 @@ class VIEW3D_PT_sdvae_face(bpy.types.Panel):
             row.operator("sdvae.get_face_model", text="From Archive...", icon="FILE_ARCHIVE")
             row.operator("sdvae.get_face_model", text="Download", icon="URL").download = True
         layout.operator("sdvae.add_face", icon="USER")
-        ob = context.active_object
-        if ob is None or not ob.sdvae.is_face:
+        ob = _face(context)
+        if ob is None:
             layout.label(text="Select an SDVAE face", icon="INFO")
             return
         props = ob.sdvae
@@ -35,6 +45,105 @@ class VIEW3D_PT_sdvae_face(bpy.types.Panel):
         col.prop(props, "detail_strength")
         col.prop(props, "image")
         layout.operator("sdvae.test_pattern", icon="TEXTURE")
+
+
+class VIEW3D_PT_sdvae_identity(_SDVAEPanel, bpy.types.Panel):
+    bl_idname = "VIEW3D_PT_sdvae_identity"
+    bl_label = "Identity"
+    bl_parent_id = "VIEW3D_PT_sdvae_face"
+
+    @classmethod
+    def poll(cls, context):
+        return _face(context) is not None
+
+    def draw(self, context):
+        from ..bridge import live
+
+        layout = self.layout
+        ob = _face(context)
+        props = ob.sdvae
+        layout.prop(props, "checkpoint")
+        row = layout.row(align=True)
+        row.prop(props, "seed")
+        op = row.operator("sdvae.generate", text="Random", icon="FILE_REFRESH")
+        op.source, op.seed = "PRIOR", props.seed
+        row = layout.row(align=True)
+        row.operator("sdvae.generate", text="From Map...", icon="IMAGE_DATA").source = "FILE"
+        row.operator("sdvae.generate", text="Stored Code", icon="DECORATE_KEYFRAME").source = "STORED"
+        n = len(props.identity_code)
+        layout.label(text=f"Identity code: {n} values" if n else "No identity yet: generate one", icon="INFO")
+        err = live.last_error(ob)
+        if err:
+            layout.label(text=err[:120], icon="ERROR")
+
+
+class VIEW3D_PT_sdvae_age_expression(_SDVAEPanel, bpy.types.Panel):
+    bl_idname = "VIEW3D_PT_sdvae_age_expression"
+    bl_label = "Age & Expression"
+    bl_parent_id = "VIEW3D_PT_sdvae_face"
+
+    @classmethod
+    def poll(cls, context):
+        return _face(context) is not None
+
+    def draw(self, context):
+        layout = self.layout
+        ob = _face(context)
+        props = ob.sdvae
+        ctrl = props.controller
+        if ctrl is not None and "age" in ctrl.keys():
+            layout.prop(ctrl, '["age"]', text="Age (rig)")
+            age = float(ctrl["age"])
+        else:
+            layout.prop(props, "age_years")
+            age = props.age_years
+        if not AGE_MIN_TRAINED <= age <= AGE_MAX_TRAINED:
+            layout.label(text=f"Extrapolating: trained on {AGE_MIN_TRAINED:g}-{AGE_MAX_TRAINED:g} years", icon="ERROR")
+        layout.prop(props, "live")
+        layout.prop(context.scene, "sdvae_live_details", text="Live Details (scene)")
+        keys = ob.data.shape_keys
+        if keys is not None:
+            active = [kb for kb in keys.key_blocks[1:] if abs(kb.value) > 1e-4]
+            layout.label(text=f"Expression: {len(active)} of {len(keys.key_blocks) - 1} shape keys active")
+            layout.template_list("MESH_UL_shape_keys", "", keys, "key_blocks", ob, "active_shape_key_index", rows=4)
+
+
+class VIEW3D_PT_sdvae_animation(_SDVAEPanel, bpy.types.Panel):
+    bl_idname = "VIEW3D_PT_sdvae_animation"
+    bl_label = "Animation"
+    bl_parent_id = "VIEW3D_PT_sdvae_face"
+
+    @classmethod
+    def poll(cls, context):
+        return _face(context) is not None
+
+    def draw(self, context):
+        layout = self.layout
+        ob = _face(context)
+        ctrl = ob.sdvae.controller
+        if ctrl is None:
+            layout.operator("sdvae.add_control_rig", icon="EMPTY_AXIS")
+        else:
+            layout.label(text=f"Controls: {ctrl.name}", icon="EMPTY_AXIS")
+        layout.operator("sdvae.import_expression", text="Import Performance...", icon="IMPORT")
+
+
+class VIEW3D_PT_sdvae_bake(_SDVAEPanel, bpy.types.Panel):
+    bl_idname = "VIEW3D_PT_sdvae_bake"
+    bl_label = "Bake"
+    bl_parent_id = "VIEW3D_PT_sdvae_face"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    @classmethod
+    def poll(cls, context):
+        return _face(context) is not None
+
+    def draw(self, context):
+        layout = self.layout
+        col = layout.column(align=True)
+        col.operator("sdvae.bake_map", text="Bake Map...", icon="RENDER_STILL")
+        col.operator("sdvae.bake_sequence", text="Bake Frame Range...", icon="RENDER_ANIMATION")
+        col.operator("sdvae.bake_wrinkle_maps", icon="NODE_MATERIAL")
 
 
 def menu_func_add_mesh(self, context):

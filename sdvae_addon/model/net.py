@@ -14,8 +14,7 @@ import torch
 from torch import nn
 
 from ..errors import ShapeError
-
-AGE_MIN, AGE_MAX = 16.0, 68.0
+from . import AGE_MAX, AGE_MIN  # noqa: F401  (re-exported)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,6 +29,7 @@ class ModelConfig:
     bottleneck: int = 4  # spatial size of the coarsest feature map
     disc_hidden: int = 256  # discriminator MLP width
     map_scale_mm: float = 0.1  # maps are divided by this inside the network
+    positional: bool = True  # learned per-texel feature maps in the decoder (the maps have a fixed UV layout)
 
     def __post_init__(self):
         if self.size < 16 or self.size & (self.size - 1):
@@ -61,6 +61,7 @@ class ModelConfig:
         if unknown:
             raise ShapeError(f"unknown model settings {sorted(unknown)}: the checkpoint is from a newer version")
         d = dict(d)
+        d.setdefault("positional", False)  # checkpoints from before the positional maps
         if "channels" in d:
             d["channels"] = tuple(int(c) for c in d["channels"])
         return cls(**d)
@@ -100,7 +101,9 @@ class Decoder(nn.Module):
     """G_f: (z_id (B, Z), expression (B, E), age_norm (B,)) -> map (B, 1, H, W) mm.
 
     The conditions enter at the bottleneck and again at every resolution (as per-channel biases), so expression
-    and age can shape details at every scale.
+    and age can shape details at every scale. With `positional`, every resolution also adds a learned feature map
+    (and the output a learned mean map): detail maps live in one fixed UV layout, and convolutions alone cannot
+    tell where on the face they are, which is where a wrinkle must go. It adds parameters, not FLOPs.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -112,21 +115,31 @@ class Decoder(nn.Module):
         self.fc = nn.Linear(cond, chans[0] * cfg.bottleneck**2)
         self.ups = nn.ModuleList()
         self.films = nn.ModuleList()
-        cin = chans[0]
+        self.pos = nn.ParameterList()
+        cin, res = chans[0], cfg.bottleneck
         for c in chans:
+            res *= 2
+            if cfg.positional:
+                self.pos.append(nn.Parameter(torch.zeros(1, c, res, res)))
             extra = [_block(c, c, 1)] if c >= cfg.deep_from else []
             self.ups.append(nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), _block(cin, c, 1), *extra))
             self.films.append(nn.Linear(cfg.expressions + 1, c))
             cin = c
         self.out = nn.Conv2d(cin, 1, 3, 1, 1)
+        self.mean = nn.Parameter(torch.zeros(1, 1, res, res)) if cfg.positional else None
         self.scale = cfg.map_scale_mm
 
     def forward(self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor) -> torch.Tensor:
         cond = torch.cat([expression, age_norm[:, None]], dim=1)  # (B, E + 1)
         h = self.fc(torch.cat([z_id, cond], dim=1)).view(-1, self.c0, self.bottleneck, self.bottleneck)
-        for up, film in zip(self.ups, self.films, strict=True):
+        for i, (up, film) in enumerate(zip(self.ups, self.films, strict=True)):
             h = up(h) + film(cond)[:, :, None, None]
-        return self.out(h) * self.scale  # (B, 1, H, W) mm
+            if self.mean is not None:
+                h = h + self.pos[i]
+        out = self.out(h)
+        if self.mean is not None:
+            out = out + self.mean
+        return out * self.scale  # (B, 1, H, W) mm
 
 
 class GradReverse(torch.autograd.Function):

@@ -36,6 +36,9 @@ class TrainConfig:
     batch: int = 12  # per process
     lr: float = 1e-4
     kl_weight: float = 0.01
+    # "sum": L_rec in mm² summed over a map's texels and KL in nats summed over the code, per map (the usual VAE
+    # likelihood scaling); "mean": both averaged, with maps in units of map_scale_mm (a far stronger KL and L_dis).
+    reduction: str = "sum"
     lambda_max: float = 9.0  # gradient-reversal factor after annealing
     anneal_steps: int = 4000  # λ follows the DANN schedule 2/(1+exp(-10 p)) - 1 over these steps
     disentangle: bool = True  # False: the ablation without L_dis
@@ -92,9 +95,14 @@ def losses(model, maps, codes, ages_norm, step: int, cfg: TrainConfig, generator
     eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
     z = mu + eps * (0.5 * logvar).exp()
     recon = net.decoder(z, codes, ages_norm)
-    scale = net.config.map_scale_mm
-    rec = F.mse_loss(recon.float() / scale, maps / scale)
-    kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).float().mean()
+    kl_terms = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).float()
+    if cfg.reduction == "sum":
+        rec = (recon.float() - maps).pow(2).flatten(1).sum(1).mean()
+        kl = kl_terms.sum(1).mean()
+    else:
+        scale = net.config.map_scale_mm
+        rec = F.mse_loss(recon.float() / scale, maps / scale)
+        kl = kl_terms.mean()
     total = rec + cfg.kl_weight * kl
     stats = {"rec": rec.detach(), "kl": kl.detach()}
     lam = grl_lambda(step, cfg)

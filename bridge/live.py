@@ -1,0 +1,232 @@
+"""Live details: every SDVAE face's map follows its identity code, age and shape keys, in the viewport, on
+`frame_set`, on playback and in (animation) renders.
+
+One decode per distinct state: a face's state is (checkpoint, identity code, age, expression code); `refresh()`
+compares it with the state last written and decodes only when it changed, and the runtime caches decoded maps, so
+an unchanged frame never decodes again. Handlers:
+
+- `frame_change_post` (scene, depsgraph): reads the *evaluated* age and shape-key values (animation and drivers
+  applied) and writes the map of that same frame, so renders and exports see it;
+- `depsgraph_update_post`: an artist moved a shape-key slider (or a driver's controller): the same refresh;
+- `load_post`: a reopened file refreshes its faces (the map of its current frame);
+- `save_pre`: packs the detail images (pixels written after `pack()` are not saved otherwise).
+Age changes from the panel call `refresh()` directly (the property's update callback). All handlers are
+persistent and registered by the add-on, so saved files reopen live.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import bpy
+import numpy as np
+from bpy.app.handlers import persistent
+
+from ..sdvae_addon.errors import SdvaeError
+from . import face_object
+
+log = logging.getLogger(__name__)
+
+_RUNTIMES: dict = {}  # checkpoint name or path -> DetailRuntime
+_LAST: dict = {}  # object session uid -> state key last written
+_ERRORS: dict = {}  # object session uid -> last error message (shown in the panel)
+STATS = {"decodes": 0, "refreshes": 0, "last_ms": 0.0}
+
+
+def runtime(checkpoint: str = "default"):
+    """The decoding runtime of a checkpoint (onnxruntime when available, torch otherwise), loaded once."""
+    from ..sdvae_addon.runtime import load_runtime
+
+    key = checkpoint or "default"
+    rt = _RUNTIMES.get(key)
+    if rt is None:
+        rt = load_runtime(key)
+        _RUNTIMES[key] = rt
+    return rt
+
+
+def clear() -> None:
+    _RUNTIMES.clear()
+    _LAST.clear()
+    _ERRORS.clear()
+
+
+def identity_code(ob) -> np.ndarray:
+    coll = ob.sdvae.identity_code
+    z = np.empty(len(coll), np.float32)
+    coll.foreach_get("value", z)
+    return z
+
+
+def set_identity_code(ob, z) -> None:
+    z = np.asarray(z, np.float32).ravel()
+    coll = ob.sdvae.identity_code
+    coll.clear()
+    for _ in range(len(z)):
+        coll.add()
+    coll.foreach_set("value", z)
+    _LAST.pop(ob.session_uid, None)
+
+
+def has_identity(ob) -> bool:
+    return len(ob.sdvae.identity_code) > 0
+
+
+def expression_code(ob, names, depsgraph=None) -> np.ndarray:
+    """(E,) shape-key values in the checkpoint's expression order; evaluated (animated, driven) given a depsgraph."""
+    keys = ob.data.shape_keys
+    code = np.zeros(len(names), np.float32)
+    if keys is None:
+        return code
+    if depsgraph is not None:
+        keys = keys.evaluated_get(depsgraph)
+    blocks = keys.key_blocks
+    for k, name in enumerate(names):
+        kb = blocks.get(name)
+        if kb is not None and not kb.mute:
+            code[k] = kb.value
+    return code
+
+
+def current_age(ob, depsgraph=None) -> float:
+    src = ob.evaluated_get(depsgraph) if depsgraph is not None else ob
+    return float(src.sdvae.age_years)
+
+
+def state(ob, depsgraph=None):
+    """(runtime, z, expression code, age) of a face now."""
+    rt = runtime(ob.sdvae.checkpoint)
+    z = identity_code(ob)
+    return rt, z, expression_code(ob, rt.expression_names, depsgraph), current_age(ob, depsgraph)
+
+
+def compute_map(ob, depsgraph=None) -> np.ndarray:
+    """The exact decoded map (mm) of a face in its current (or evaluated) state."""
+    rt, z, code, age = state(ob, depsgraph)
+    return rt.decode(z, code, age)
+
+
+def is_live(ob) -> bool:
+    return bool(
+        ob is not None
+        and ob.type == "MESH"
+        and ob.sdvae.is_face
+        and ob.sdvae.live
+        and has_identity(ob)
+        and face_object.detail_image(ob) is not None
+    )
+
+
+def refresh(ob, depsgraph=None, force: bool = False) -> bool:
+    """Decode and write the face's map if its state changed since the last write; True when it wrote."""
+    if not is_live(ob):
+        return False
+    t0 = time.perf_counter()
+    rt, z, code, age = state(ob, depsgraph)
+    key = (ob.sdvae.checkpoint, z.tobytes(), code.tobytes(), age)
+    uid = ob.session_uid
+    STATS["refreshes"] += 1
+    if not force and _LAST.get(uid) == key:
+        return False
+    before = rt.decodes
+    m = rt.decode(z, code, age)
+    STATS["decodes"] += rt.decodes - before
+    face_object.write_map(face_object.detail_image(ob), m, pack=False)
+    _LAST[uid] = key
+    _ERRORS.pop(uid, None)
+    STATS["last_ms"] = (time.perf_counter() - t0) * 1e3
+    return True
+
+
+def scene_enabled(scene) -> bool:
+    return bool(getattr(scene, "sdvae_live_details", True))
+
+
+def refresh_scene(scene, depsgraph=None, force: bool = False) -> int:
+    """Refresh every live face in the scene; errors are kept per object (a handler must never raise)."""
+    if scene is None or not scene_enabled(scene):
+        return 0
+    n = 0
+    for ob in scene.objects:
+        if ob.type != "MESH" or not ob.sdvae.is_face:
+            continue
+        try:
+            n += refresh(ob, depsgraph, force)
+        except SdvaeError as e:
+            _ERRORS[ob.session_uid] = str(e)
+            log.warning("SDVAE details of %s: %s", ob.name, e)
+    return n
+
+
+def last_error(ob) -> str:
+    return _ERRORS.get(ob.session_uid, "")
+
+
+# --- handlers ---------------------------------------------------------------------------------------------------
+
+
+@persistent
+def on_frame_change_post(scene, depsgraph=None):
+    refresh_scene(scene, depsgraph)
+
+
+@persistent
+def on_depsgraph_update_post(scene, depsgraph=None):
+    if depsgraph is None or not scene_enabled(scene):
+        return
+    # Only react to updates of faces or of their shape keys (a slider, a driver's controller).
+    touched = False
+    for upd in depsgraph.updates:
+        idb = upd.id
+        if isinstance(idb, bpy.types.Key) or (isinstance(idb, bpy.types.Object) and idb.sdvae.is_face):
+            touched = True
+            break
+    if touched:
+        refresh_scene(scene, depsgraph)
+
+
+@persistent
+def on_load_post(*_args):
+    _LAST.clear()
+    _ERRORS.clear()
+    scene = bpy.context.scene
+    if scene is not None:
+        refresh_scene(scene, bpy.context.evaluated_depsgraph_get(), force=True)
+
+
+@persistent
+def on_save_pre(*_args):
+    for ob in bpy.data.objects:
+        if ob.type == "MESH" and ob.sdvae.is_face:
+            img = face_object.detail_image(ob)
+            if img is not None and img.has_data:
+                img.pack()
+
+
+HANDLERS = (
+    ("frame_change_post", on_frame_change_post),
+    ("depsgraph_update_post", on_depsgraph_update_post),
+    ("load_post", on_load_post),
+    ("save_pre", on_save_pre),
+)
+
+
+def register_handlers() -> None:
+    for name, fn in HANDLERS:
+        lst = getattr(bpy.app.handlers, name)
+        for h in [h for h in lst if _same(h, fn)]:
+            lst.remove(h)  # a reloaded add-on must not run its old handlers too
+        lst.append(fn)
+
+
+def unregister_handlers() -> None:
+    for name, fn in HANDLERS:
+        lst = getattr(bpy.app.handlers, name)
+        for h in [h for h in lst if _same(h, fn)]:
+            lst.remove(h)
+    clear()
+
+
+def _same(h, fn) -> bool:
+    return getattr(h, "__name__", "") == fn.__name__ and getattr(h, "__module__", "") == fn.__module__

@@ -1,0 +1,1 @@
+"""Facial performances: expression-coefficient tracks read from capture files and turned into keyframes."""

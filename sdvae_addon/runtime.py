@@ -1,0 +1,288 @@
+"""Decoding for interactive use (Blender, batch export): a checkpoint's decoder, encoder and prior behind one object
+that runs on onnxruntime without torch when it can, on torch otherwise, with a cache of decoded maps.
+
+    rt = load_runtime("default")                    # backend "onnxruntime" when it is importable
+    z = rt.sample(seed=3)                           # (Z,) from the checkpoint's latent prior
+    m = rt.decode(z, code, age_years=45.0)          # (H, W) float32 mm; the same inputs never decode twice
+
+The ONNX files live next to the checkpoint (`X.safetensors` -> `X.decoder.onnx`, `X.encoder.onnx`); missing or older
+ones are exported with torch when torch is installed (into the user cache when that folder is read-only). The
+checkpoint's configuration, metadata and prior are read with safetensors' numpy API: no torch needed.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CheckpointError, MissingDependencyError, ShapeError
+from .model import AGE_MAX, AGE_MIN
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "onnxruntime", "torch")
+
+
+def normalise_age(age_years):
+    """Age in years -> [-1, 1] over the trained range [16, 68] (linear; extrapolates outside)."""
+    return (np.asarray(age_years, np.float32) - AGE_MIN) / (AGE_MAX - AGE_MIN) * 2.0 - 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointInfo:
+    """What a checkpoint says about itself, read without torch."""
+
+    path: Path
+    config: dict  # ModelConfig.to_dict()
+    meta: dict
+    train_state: dict
+    prior: object | None  # GaussianMixturePrior
+
+    @property
+    def latent(self) -> int:
+        return int(self.config["latent"])
+
+    @property
+    def size(self) -> int:
+        return int(self.config["size"])
+
+    @property
+    def expression_names(self) -> tuple[str, ...]:
+        names = tuple(self.meta.get("code_names") or ())
+        n = int(self.config["expressions"])
+        return names if len(names) == n else tuple(f"e{k:02d}" for k in range(n))
+
+
+def read_info(name_or_path) -> CheckpointInfo:
+    """Configuration, metadata and latent prior of a checkpoint (a shipped name, a file or a run folder)."""
+    from .model.checkpoint import FORMAT, resolve
+
+    path = resolve(name_or_path)
+    try:
+        from safetensors import safe_open
+    except ImportError:
+        raise MissingDependencyError(
+            "safetensors is not installed: pip install safetensors (the extension zip bundles it)"
+        ) from None
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            metadata = f.metadata() or {}
+            prior_tensors = {k: f.get_tensor(k) for k in f.keys() if k.startswith("prior.")}
+    except Exception as e:  # safetensors raises its own SafetensorError
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint ({type(e).__name__}: {e}); it is truncated or corrupt: "
+            "copy it again or retrain"
+        ) from None
+    if metadata.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is a safetensors file but not an SDVAE checkpoint (no '{FORMAT}' metadata)")
+    try:
+        config = json.loads(metadata["config"])
+        meta = json.loads(metadata.get("meta", "{}"))
+        train_state = json.loads(metadata.get("train_state", "{}"))
+    except (KeyError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: its configuration cannot be read ({e}); the file is damaged") from None
+    prior = None
+    if prior_tensors:
+        from .model.prior import GaussianMixturePrior
+
+        prior = GaussianMixturePrior.from_tensors(prior_tensors)
+    return CheckpointInfo(path, config, meta, train_state, prior)
+
+
+def onnx_path(checkpoint_path: Path, part: str) -> Path:
+    p = Path(checkpoint_path)
+    return p.with_name(f"{p.stem}.{part}.onnx")
+
+
+def _fresh(onnx: Path, ckpt: Path) -> bool:
+    return onnx.is_file() and onnx.stat().st_mtime >= ckpt.stat().st_mtime
+
+
+def ensure_onnx(info: CheckpointInfo, part: str) -> Path:
+    """The checkpoint's ONNX `part` ("decoder" or "encoder"), exported with torch if missing or stale."""
+    here = onnx_path(info.path, part)
+    digest = hashlib.sha256(f"{info.path.resolve()}:{info.path.stat().st_mtime_ns}".encode()).hexdigest()[:16]
+    from .paths import user_cache_dir
+
+    cached = user_cache_dir() / "onnx" / f"{info.path.stem}-{digest}.{part}.onnx"
+    for candidate in (here, cached):
+        if _fresh(candidate, info.path):
+            return candidate
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise MissingDependencyError(
+            f"{info.path} has no exported {part} ({here.name}) and torch is not installed to export it: run "
+            f"`python -m sdvae_addon export` where torch is installed, or install torch (add-on preferences)"
+        ) from None
+    from .model import checkpoint
+    from .model.onnx_decode import export_onnx
+
+    model = checkpoint.load(info.path).model
+    target = here if os.access(here.parent, os.W_OK) else cached
+    target.parent.mkdir(parents=True, exist_ok=True)
+    log.info("exporting the %s of %s to %s", part, info.path, target)
+    return export_onnx(model, target, part=part)
+
+
+def _have(module: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(module) is not None
+
+
+class DetailRuntime:
+    """Decode and encode detail maps with one checkpoint; `backend` is "onnxruntime" or "torch"."""
+
+    def __init__(self, info: CheckpointInfo, backend: str = "auto", threads: int | None = None, cache_size: int = 256):
+        if backend not in BACKENDS:
+            raise ShapeError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "auto":
+            backend = "onnxruntime" if _have("onnxruntime") else "torch"
+        self.info = info
+        self.backend = backend
+        self.threads = threads
+        self._decoder = None
+        self._encoder = None
+        self._torch_model = None
+        self._cache: collections.OrderedDict = collections.OrderedDict()
+        self.cache_size = int(cache_size)
+        self.decodes = 0  # decodes actually run (cache misses), for tests and benchmarks
+        if backend == "onnxruntime":
+            from .model.onnx_decode import OrtDecoder
+
+            self._decoder = OrtDecoder(ensure_onnx(info, "decoder"), threads=threads, allow_spinning=False)
+        elif not _have("torch"):
+            raise MissingDependencyError(
+                "neither onnxruntime nor torch is installed: install the extension from its zip (it bundles "
+                "onnxruntime) or pip install onnxruntime"
+            )
+
+    # -------------------------------------------------------------------------------------------------- properties
+    @property
+    def latent(self) -> int:
+        return self.info.latent
+
+    @property
+    def size(self) -> int:
+        return self.info.size
+
+    @property
+    def expression_names(self) -> tuple[str, ...]:
+        return self.info.expression_names
+
+    @property
+    def prior(self):
+        return self.info.prior
+
+    def _torch(self):
+        if self._torch_model is None:
+            from .model import checkpoint
+
+            self._torch_model = checkpoint.load(self.info.path).model
+        return self._torch_model
+
+    # ------------------------------------------------------------------------------------------------------ decode
+    def _check(self, z, code, age) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        z = np.asarray(z, np.float32)
+        code = np.asarray(code, np.float32)
+        age = np.asarray(age, np.float32)
+        if z.shape[-1] != self.latent:
+            raise ShapeError(f"identity codes must have {self.latent} entries, got shape {z.shape}")
+        if code.shape[-1] != len(self.expression_names):
+            raise ShapeError(f"expression codes must have {len(self.expression_names)} entries, got {code.shape}")
+        if not (np.isfinite(z).all() and np.isfinite(code).all() and np.isfinite(age).all()):
+            raise ShapeError("identity, expression and age must be finite numbers")
+        return z, code, age
+
+    def decode_batch(self, z, code, age_years) -> np.ndarray:
+        """z (B, Z), code (B, E), age_years (B,) -> (B, H, W) float32 mm (no cache)."""
+        z, code, age = self._check(z, code, age_years)
+        z, code = np.atleast_2d(z), np.atleast_2d(code)
+        age = np.broadcast_to(age, (len(z),))
+        self.decodes += len(z)
+        if self._decoder is not None:
+            return self._decoder.decode(
+                np.ascontiguousarray(z), np.ascontiguousarray(code), np.ascontiguousarray(normalise_age(age))
+            )
+        import torch
+
+        with torch.no_grad():
+            out = self._torch().decode(
+                torch.from_numpy(np.ascontiguousarray(z)),
+                torch.from_numpy(np.ascontiguousarray(code)),
+                torch.from_numpy(np.ascontiguousarray(normalise_age(age))),
+            )
+        return out[:, 0].numpy()
+
+    def decode(self, z, code, age_years: float) -> np.ndarray:
+        """(Z,), (E,), age in years -> (H, W) float32 mm, from the cache when these exact inputs were decoded."""
+        z, code, age = self._check(z, code, age_years)
+        key = (z.tobytes(), code.tobytes(), float(age))
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        out = self.decode_batch(z[None], code[None], age[None])[0]
+        out.setflags(write=False)
+        self._cache[key] = out
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return out
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+
+    # ------------------------------------------------------------------------------------------------------ encode
+    def encode(self, map_mm) -> np.ndarray:
+        """(H, W) map in mm -> (Z,) posterior-mean identity code."""
+        x = np.asarray(map_mm, np.float32)
+        if x.shape != (self.size, self.size):
+            raise ShapeError(f"the map is {x.shape}, this model encodes ({self.size}, {self.size}) maps")
+        if not np.isfinite(x).all():
+            raise ShapeError("the map contains NaN or infinity")
+        if self.backend == "onnxruntime":
+            if self._encoder is None:
+                from .model.onnx_decode import OrtEncoder
+
+                self._encoder = OrtEncoder(ensure_onnx(self.info, "encoder"), threads=self.threads)
+            return self._encoder.encode(x[None]).mu[0]
+        import torch
+
+        with torch.no_grad():
+            mu, _ = self._torch().encode(torch.from_numpy(x)[None, None])
+        return mu[0].numpy()
+
+    def sample(self, seed: int = 0) -> np.ndarray:
+        """(Z,) an identity code from the latent prior (a standard normal if the checkpoint has none)."""
+        if self.prior is not None:
+            return self.prior.sample(1, int(seed))[0]
+        return np.random.default_rng(int(seed)).standard_normal(self.latent).astype(np.float32)
+
+
+def load_runtime(name_or_path="default", backend: str = "auto", threads: int | None = None) -> DetailRuntime:
+    return DetailRuntime(read_info(name_or_path), backend=backend, threads=threads)
+
+
+def resize_map(map_mm: np.ndarray, size: int) -> np.ndarray:
+    """Box-filter a square map down by an integer factor (or return it unchanged) to the model's size."""
+    m = np.asarray(map_mm, np.float32)
+    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+        raise ShapeError(f"detail maps are square (H, W) arrays, got shape {m.shape}")
+    n = m.shape[0]
+    if n == size:
+        return m
+    if n < size or n % size:
+        raise ShapeError(
+            f"the map is {n}x{n}; this model needs {size}x{size} (or a whole multiple of it to be averaged down): "
+            "resample it first"
+        )
+    f = n // size
+    return m.reshape(size, f, size, f).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
