@@ -26,7 +26,7 @@ def fcurve_for(idb, data_path: str, index: int = 0, frame: float = 1.0):
 
     ad = idb.animation_data
     if ad is None or ad.action is None:
-        idb.keyframe_insert(data_path, index=index, frame=frame)  # creates the action, its slot and channel bag
+        idb.keyframe_insert(data_path, frame=frame)  # creates the action, its slot and channel bag
         ad = idb.animation_data
     bag = anim_utils.action_ensure_channelbag_for_slot(ad.action, ad.action_slot)
     fc = bag.fcurves.find(data_path, index=index)

@@ -34,7 +34,10 @@ def current_map(ob) -> np.ndarray:
     return face_object.read_map(img) * np.float32(ob.sdvae.detail_strength)
 
 
-def write_maps(context, m: np.ndarray, stem: Path, exr: bool, png16: bool, normal: str, texel=None) -> list[Path]:
+def write_maps(
+    context, m: np.ndarray, stem: Path, exr: bool, png16: bool, normal: str, texel=None, clipped: list | None = None
+) -> list[Path]:
+    """Write the chosen files for one map; texels clipped by the PNG's range are counted into `clipped`."""
     from ..bridge import image_io
     from ..sdvae_addon.detail.normalmap import tangent_normal_map
 
@@ -42,7 +45,10 @@ def write_maps(context, m: np.ndarray, stem: Path, exr: bool, png16: bool, norma
     if exr:
         out.append(image_io.save_exr(stem.with_name(stem.name + ".exr"), m))
     if png16:
-        out.append(image_io.save_png16(stem.with_name(stem.name + ".png"), m)[0])
+        path, n = image_io.save_png16(stem.with_name(stem.name + ".png"), m)
+        out.append(path)
+        if clipped is not None:
+            clipped.append(n)
     if normal != "NONE":
         texel = _texel_mm(context, m.shape[0]) if texel is None else texel
         n = tangent_normal_map(m, texel, convention=normal)
@@ -83,11 +89,18 @@ class SDVAE_OT_bake_map(_BakeOptions, bpy.types.Operator):
         stem = Path(bpy.path.abspath(self.filepath))
         if stem.suffix.lower() in (".exr", ".png"):
             stem = stem.with_suffix("")
+        clipped = []
         try:
-            written = write_maps(context, current_map(context.active_object), stem, self.exr, self.png16, self.normal)
+            written = write_maps(
+                context, current_map(context.active_object), stem, self.exr, self.png16, self.normal, clipped=clipped
+            )
         except (SdvaeError, OSError) as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
+        if sum(clipped):
+            self.report(
+                {"WARNING"}, f"{sum(clipped)} texels beyond the 16-bit PNG's ±0.914 mm were clipped (EXR keeps them)"
+            )
         self.report({"INFO"}, "Baked " + ", ".join(p.name for p in written))
         return {"FINISHED"}
 

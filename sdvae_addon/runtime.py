@@ -5,8 +5,9 @@ that runs on onnxruntime without torch when it can, on torch otherwise, with a c
     z = rt.sample(seed=3)                           # (Z,) from the checkpoint's latent prior
     m = rt.decode(z, code, age_years=45.0)          # (H, W) float32 mm; the same inputs never decode twice
 
-The ONNX files live next to the checkpoint (`X.safetensors` -> `X.decoder.onnx`, `X.encoder.onnx`); missing or older
-ones are exported with torch when torch is installed (into the user cache when that folder is read-only). The
+The ONNX files live next to the checkpoint (`X.safetensors` -> `X.decoder.onnx`, `X.encoder.onnx`) and record the
+checkpoint's SHA-256; missing or stale ones are exported with torch when torch is installed (into the user cache
+when that folder is read-only). The
 checkpoint's configuration, metadata and prior are read with safetensors' numpy API: no torch needed.
 """
 
@@ -101,20 +102,47 @@ def onnx_path(checkpoint_path: Path, part: str) -> Path:
     return p.with_name(f"{p.stem}.{part}.onnx")
 
 
-def _fresh(onnx: Path, ckpt: Path) -> bool:
-    return onnx.is_file() and onnx.stat().st_mtime >= ckpt.stat().st_mtime
+def checkpoint_sha256(path: Path) -> str:
+    """The fingerprint an exported ONNX file records of the checkpoint it came from (file mtimes do not survive
+    zips and copies; this does)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
-def ensure_onnx(info: CheckpointInfo, part: str) -> Path:
-    """The checkpoint's ONNX `part` ("decoder" or "encoder"), exported with torch if missing or stale."""
+def export_metadata(path: Path) -> dict[str, str]:
+    return {"checkpoint_sha256": checkpoint_sha256(Path(path))}
+
+
+def _load_part(path: Path, part: str, sha: str, threads):
+    """An Ort model for `path` if it exists and was exported from the checkpoint with this fingerprint, else None."""
+    if not path.is_file():
+        return None
+    from .model.onnx_decode import OrtDecoder, OrtEncoder
+
+    cls = OrtDecoder if part == "decoder" else OrtEncoder
+    try:
+        model = cls(path, threads=threads, allow_spinning=False)
+    except CheckpointError as e:
+        log.warning("ignoring %s: %s", path, e)
+        return None
+    return model if model.metadata.get("checkpoint_sha256") == sha else None
+
+
+def load_onnx(info: CheckpointInfo, part: str, threads=None):
+    """The checkpoint's ONNX `part` ("decoder" or "encoder") on onnxruntime: the file beside the checkpoint, or one
+    in the user cache, when its recorded fingerprint matches; otherwise exported now with torch."""
     here = onnx_path(info.path, part)
-    digest = hashlib.sha256(f"{info.path.resolve()}:{info.path.stat().st_mtime_ns}".encode()).hexdigest()[:16]
+    sha = checkpoint_sha256(info.path)
     from .paths import user_cache_dir
 
-    cached = user_cache_dir() / "onnx" / f"{info.path.stem}-{digest}.{part}.onnx"
+    cached = user_cache_dir() / "onnx" / f"{info.path.stem}-{sha[:16]}.{part}.onnx"
     for candidate in (here, cached):
-        if _fresh(candidate, info.path):
-            return candidate
+        model = _load_part(candidate, part, sha, threads)
+        if model is not None:
+            return model
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -129,7 +157,8 @@ def ensure_onnx(info: CheckpointInfo, part: str) -> Path:
     target = here if os.access(here.parent, os.W_OK) else cached
     target.parent.mkdir(parents=True, exist_ok=True)
     log.info("exporting the %s of %s to %s", part, info.path, target)
-    return export_onnx(model, target, part=part)
+    export_onnx(model, target, part=part, metadata={"checkpoint_sha256": sha})
+    return _load_part(target, part, sha, threads)
 
 
 def _have(module: str) -> bool:
@@ -156,9 +185,7 @@ class DetailRuntime:
         self.cache_size = int(cache_size)
         self.decodes = 0  # decodes actually run (cache misses), for tests and benchmarks
         if backend == "onnxruntime":
-            from .model.onnx_decode import OrtDecoder
-
-            self._decoder = OrtDecoder(ensure_onnx(info, "decoder"), threads=threads, allow_spinning=False)
+            self._decoder = load_onnx(info, "decoder", threads)
         elif not _have("torch"):
             raise MissingDependencyError(
                 "neither onnxruntime nor torch is installed: install the extension from its zip (it bundles "
@@ -250,9 +277,7 @@ class DetailRuntime:
             raise ShapeError("the map contains NaN or infinity")
         if self.backend == "onnxruntime":
             if self._encoder is None:
-                from .model.onnx_decode import OrtEncoder
-
-                self._encoder = OrtEncoder(ensure_onnx(self.info, "encoder"), threads=self.threads)
+                self._encoder = load_onnx(self.info, "encoder", self.threads)
             return self._encoder.encode(x[None]).mu[0]
         import torch
 

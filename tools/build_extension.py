@@ -41,15 +41,12 @@ def export_default_onnx() -> None:
     ckpt = ROOT / "sdvae_addon" / "checkpoints" / "default.safetensors"
     if not ckpt.exists():
         return
-    for part in ("decoder", "encoder"):
-        onnx = ckpt.with_name(f"default.{part}.onnx")
-        if onnx.exists() and onnx.stat().st_mtime >= ckpt.stat().st_mtime:
-            continue
-        sys.path.insert(0, str(ROOT))
-        from sdvae_addon.model import checkpoint
-        from sdvae_addon.model.onnx_decode import export_onnx
+    sys.path.insert(0, str(ROOT))
+    from sdvae_addon import runtime
 
-        export_onnx(checkpoint.load(ckpt).model, onnx, part=part)
+    info = runtime.read_info(ckpt)
+    for part in ("decoder", "encoder"):
+        runtime.load_onnx(info, part)  # exports when missing or not from this checkpoint (by its SHA-256)
 
 
 def _link_or_copy(src: str, dst: str) -> None:

@@ -152,8 +152,14 @@ def cmd_export(args) -> int:
         meta=meta,
     )
     # Export the decoder from the weights as shipped (float16-rounded), so both paths decode the same maps.
-    onnx = export_onnx(checkpoint.load(st).model, out_dir / f"{args.name}.decoder.onnx", part="decoder")
-    for p in (st, onnx):
+    from ..runtime import export_metadata
+
+    shipped = checkpoint.load(st).model
+    onnx = [
+        export_onnx(shipped, out_dir / f"{args.name}.{part}.onnx", part=part, metadata=export_metadata(st))
+        for part in ("decoder", "encoder")
+    ]
+    for p in (st, *onnx):
         print(f"{p} ({p.stat().st_size / 1e6:.1f} MB)")
     return 0
 

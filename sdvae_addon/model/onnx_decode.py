@@ -97,7 +97,9 @@ def _without_onnx_package():
         onnx_proto_utils._add_onnxscript_fn = original
 
 
-def export_onnx(model, path: str | os.PathLike, part: str = "decoder", opset: int = 17) -> Path:
+def export_onnx(
+    model, path: str | os.PathLike, part: str = "decoder", opset: int = 17, metadata: dict[str, str] | None = None
+) -> Path:
     """Write `model.decoder` or `model.encoder` (an SDVAE) as float32 ONNX with a dynamic batch axis, atomically.
 
     decoder: z_id (B, Z), expression (B, E), age_norm (B,) float32 -> map_mm (B, 1, H, W) float32 mm.
@@ -145,6 +147,7 @@ def export_onnx(model, path: str | os.PathLike, part: str = "decoder", opset: in
         "config": json.dumps(cfg.to_dict()),
         "opset": str(opset),
         "torch": torch.__version__,
+        **(metadata or {}),
     }
     path = Path(path)
     with atomic_path(path, suffix=".onnx") as tmp:
