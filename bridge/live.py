@@ -5,8 +5,12 @@ One decode per distinct state: a face's state is (checkpoint, identity code, age
 compares it with the state last written and decodes only when it changed, and the runtime caches decoded maps, so
 an unchanged frame never decodes again. Handlers:
 
+- `frame_change_pre` (scene): predicts the new frame's age and shape-key values from their F-curves (and from
+  simple `var` drivers of animated controller properties, as the control rig makes) and writes that map before
+  Blender evaluates the frame, so the mesh is evaluated once;
 - `frame_change_post` (scene, depsgraph): reads the *evaluated* age and shape-key values (animation and drivers
-  applied) and writes the map of that same frame, so renders and exports see it;
+  applied); when they differ from the prediction (NLA, complex drivers) it writes the exact map of that same frame
+  (Blender then re-evaluates the mesh), so renders and exports always see the exact map;
 - `depsgraph_update_post`: an artist moved a shape-key slider (or a driver's controller): the same refresh;
 - `load_post`: a reopened file refreshes its faces (the map of its current frame);
 - `save_pre`: packs the detail images (pixels written after `pack()` are not saved otherwise).
@@ -31,7 +35,7 @@ log = logging.getLogger(__name__)
 _RUNTIMES: dict = {}  # checkpoint name or path -> DetailRuntime
 _LAST: dict = {}  # object session uid -> state key last written
 _ERRORS: dict = {}  # object session uid -> last error message (shown in the panel)
-STATS = {"decodes": 0, "refreshes": 0, "last_ms": 0.0}
+STATS = {"decodes": 0, "refreshes": 0, "writes": 0, "last_ms": 0.0}
 
 
 def runtime(checkpoint: str = "default"):
@@ -91,7 +95,7 @@ def expression_code(ob, names, depsgraph=None) -> np.ndarray:
 
 def current_age(ob, depsgraph=None) -> float:
     src = ob.evaluated_get(depsgraph) if depsgraph is not None else ob
-    return float(src.sdvae.age_years)
+    return float(np.float32(src.sdvae.age_years))
 
 
 def state(ob, depsgraph=None):
@@ -99,6 +103,82 @@ def state(ob, depsgraph=None):
     rt = runtime(ob.sdvae.checkpoint)
     z = identity_code(ob)
     return rt, z, expression_code(ob, rt.expression_names, depsgraph), current_age(ob, depsgraph)
+
+
+# --- predicting a frame's values before Blender evaluates it -------------------------------------------------------
+
+
+class _Unpredictable(Exception):
+    pass
+
+
+def _fcurve(idb, path: str):
+    """The F-curve animating `path` on `idb`'s action (None: not animated); NLA makes it unpredictable here."""
+    ad = idb.animation_data
+    if ad is None:
+        return None
+    if ad.use_nla and len(ad.nla_tracks):
+        raise _Unpredictable
+    if ad.action is None:
+        return None
+    from bpy_extras import anim_utils
+
+    bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    return bag.fcurves.find(path) if bag is not None else None
+
+
+def _driver(idb, path: str):
+    ad = idb.animation_data
+    return ad.drivers.find(path) if ad is not None else None
+
+
+def _predict(idb, path: str, current: float, frame: float) -> float:
+    """The value `idb.path` will have at `frame`: its driver (a lone `var` of an ID property), else its F-curve."""
+    fcd = _driver(idb, path)
+    if fcd is not None and not fcd.mute:
+        d = fcd.driver
+        if len(d.variables) != 1 or len(fcd.keyframe_points) or len(fcd.modifiers):
+            raise _Unpredictable
+        var = d.variables[0]
+        if var.type != "SINGLE_PROP" or not (
+            (d.type == "SCRIPTED" and d.expression.strip() == var.name) or d.type in ("AVERAGE", "SUM")
+        ):
+            raise _Unpredictable
+        tgt = var.targets[0]
+        if tgt.id is None or not tgt.data_path.startswith('["'):
+            raise _Unpredictable
+        name = tgt.data_path[2:-2]
+        fc = _fcurve(tgt.id, tgt.data_path)
+        if fc is not None and not fc.mute:
+            return fc.evaluate(frame)
+        if name not in tgt.id.keys():
+            raise _Unpredictable
+        return float(tgt.id[name])
+    fc = _fcurve(idb, path)
+    if fc is not None and not fc.mute:
+        return fc.evaluate(frame)
+    return current
+
+
+def predicted_state(ob, frame: float):
+    """(runtime, z, code, age) expected at `frame`, or None when the animation is beyond this simple model."""
+    rt = runtime(ob.sdvae.checkpoint)
+    try:
+        age = _predict(ob, "sdvae.age_years", ob.sdvae.age_years, frame)
+        age = float(np.float32(min(max(age, 0.0), 110.0)))  # the property's range clamps animated values too
+        code = np.zeros(len(rt.expression_names), np.float32)
+        keys = ob.data.shape_keys
+        if keys is not None:
+            blocks = keys.key_blocks
+            for k, name in enumerate(rt.expression_names):
+                kb = blocks.get(name)
+                if kb is None or kb.mute:
+                    continue
+                v = _predict(keys, f'key_blocks["{name}"].value', kb.value, frame)
+                code[k] = min(max(v, kb.slider_min), kb.slider_max)
+    except _Unpredictable:
+        return None
+    return rt, identity_code(ob), code, age
 
 
 def compute_map(ob, depsgraph=None) -> np.ndarray:
@@ -118,12 +198,21 @@ def is_live(ob) -> bool:
     )
 
 
-def refresh(ob, depsgraph=None, force: bool = False) -> bool:
-    """Decode and write the face's map if its state changed since the last write; True when it wrote."""
+def refresh(ob, depsgraph=None, force: bool = False, frame: float | None = None) -> bool:
+    """Decode and write the face's map if its state changed since the last write; True when it wrote.
+
+    With `frame`, the state is the one predicted for that frame (frame_change_pre); nothing is written when it
+    cannot be predicted (the post handler then writes the exact map)."""
     if not is_live(ob):
         return False
     t0 = time.perf_counter()
-    rt, z, code, age = state(ob, depsgraph)
+    if frame is not None:
+        predicted = predicted_state(ob, frame)
+        if predicted is None:
+            return False
+        rt, z, code, age = predicted
+    else:
+        rt, z, code, age = state(ob, depsgraph)
     key = (ob.sdvae.checkpoint, z.tobytes(), code.tobytes(), age)
     uid = ob.session_uid
     STATS["refreshes"] += 1
@@ -134,6 +223,7 @@ def refresh(ob, depsgraph=None, force: bool = False) -> bool:
     STATS["decodes"] += rt.decodes - before
     face_object.write_map(face_object.detail_image(ob), m, pack=False)
     _LAST[uid] = key
+    STATS["writes"] += 1
     _ERRORS.pop(uid, None)
     STATS["last_ms"] = (time.perf_counter() - t0) * 1e3
     return True
@@ -143,7 +233,7 @@ def scene_enabled(scene) -> bool:
     return bool(getattr(scene, "sdvae_live_details", True))
 
 
-def refresh_scene(scene, depsgraph=None, force: bool = False) -> int:
+def refresh_scene(scene, depsgraph=None, force: bool = False, frame: float | None = None) -> int:
     """Refresh every live face in the scene; errors are kept per object (a handler must never raise)."""
     if scene is None or not scene_enabled(scene):
         return 0
@@ -152,7 +242,7 @@ def refresh_scene(scene, depsgraph=None, force: bool = False) -> int:
         if ob.type != "MESH" or not ob.sdvae.is_face:
             continue
         try:
-            n += refresh(ob, depsgraph, force)
+            n += refresh(ob, depsgraph, force, frame)
         except SdvaeError as e:
             _ERRORS[ob.session_uid] = str(e)
             log.warning("SDVAE details of %s: %s", ob.name, e)
@@ -164,6 +254,11 @@ def last_error(ob) -> str:
 
 
 # --- handlers ---------------------------------------------------------------------------------------------------
+
+
+@persistent
+def on_frame_change_pre(scene, *_args):
+    refresh_scene(scene, frame=scene.frame_current + scene.frame_subframe)
 
 
 @persistent
@@ -205,6 +300,7 @@ def on_save_pre(*_args):
 
 
 HANDLERS = (
+    ("frame_change_pre", on_frame_change_pre),
     ("frame_change_post", on_frame_change_post),
     ("depsgraph_update_post", on_depsgraph_update_post),
     ("load_post", on_load_post),

@@ -332,10 +332,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="decode: median ms per 256² map at batch 1 through torch and onnxruntime, and GFLOP/s against a "
         "matmul peak. facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "
         "detail composition, numpy and torch. synth: corpus generation in maps/s (24 "
-        "identities, 2 workers, alignment included) and the time of its parts. Medians "
-        "over --repeat runs.",
+        "identities, 2 workers, alignment included) and the time of its parts. frame: 48 "
+        "frames of an animated face (Subsurf 1) with live details and with them off, their ratio, and the "
+        "age / shape-key slider latency to the updated mesh (needs bpy). Medians over --repeat runs.",
     )
-    p.add_argument("name", choices=["facemodel", "synth", "decode"])
+    p.add_argument("name", choices=["facemodel", "synth", "decode", "frame"])
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeat", type=int, default=5, help="runs per timing (median reported)")
     p.set_defaults(func=cmd_bench)
