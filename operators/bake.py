@@ -68,7 +68,7 @@ class SDVAE_OT_bake_map(_BakeOptions, bpy.types.Operator):
     bl_idname = "sdvae.bake_map"
     bl_label = "Bake Map"
     bl_description = "Save the current detail map as EXR (mm), 16-bit PNG and a tangent-space normal map"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     filepath: StringProperty(subtype="FILE_PATH", description="Output path without extension (suffixes are added)")
 
@@ -109,7 +109,7 @@ class SDVAE_OT_bake_sequence(_BakeOptions, bpy.types.Operator):
     bl_idname = "sdvae.bake_sequence"
     bl_label = "Bake Frame Range"
     bl_description = "Step through the scene's frame range and save each frame's detail map (an image sequence)"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     directory: StringProperty(subtype="DIR_PATH", description="Folder of the sequence")
     prefix: StringProperty(name="Prefix", default="detail_", description="File names: <prefix>0001.exr, ...")

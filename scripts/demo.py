@@ -1,9 +1,13 @@
-"""The demo on the shipped defaults: a face with a test detail pattern, a Cycles preview render and a .blend.
+"""The demo on the shipped defaults: a face with details from the `default` checkpoint, age animated 20 -> 70 and
+an expression performance (a Live Link Face CSV imported onto a control rig), rendered and baked.
 
     python scripts/demo.py --zip dist/sdvae-0.1.0.zip --out out/demo            (bpy module, as `make demo` runs it)
     blender -b --python scripts/demo.py -- --zip dist/sdvae-0.1.0.zip --out out/demo
 
-Writes OUT/preview.png (Cycles, CPU), OUT/demo.blend and OUT/test_pattern.exr (the map in mm).
+Writes into OUT: demo.blend (live details, control rig, keyframes), performance.csv (the generated Live Link take),
+contact_sheet.png (Cycles CPU renders of 8 frames), maps/detail_0001.exr ... (the map of every frame, mm),
+demo_wrinkle_maps.blend (the same animation on a wrinkle-map set: renders without the add-on) and
+wrinkle_error.json (that set's error against exact decoding over the animation).
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -26,10 +32,12 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--zip", type=Path, help="extension zip to install (default: dist/sdvae-<version>.zip)")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "demo", help="output folder")
-    ap.add_argument("--pattern", choices=["grid", "bump"], default="grid", help="test pattern in the detail map")
-    ap.add_argument("--subdivision", type=int, default=2, help="Subdivision Surface level (render)")
-    ap.add_argument("--resolution", type=int, default=640, help="render size in pixels (square)")
-    ap.add_argument("--samples", type=int, default=24, help="Cycles samples per pixel")
+    ap.add_argument("--seed", type=int, default=7, help="identity drawn from the checkpoint's prior")
+    ap.add_argument("--frames", type=int, default=96, help="animation length (frames at 24 fps)")
+    ap.add_argument("--subdivision", type=int, default=2, help="Subdivision Surface level")
+    ap.add_argument("--resolution", type=int, default=360, help="render size of each contact-sheet frame")
+    ap.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
+    ap.add_argument("--sheet-frames", type=int, default=8, help="frames on the contact sheet")
     return ap.parse_args(argv)
 
 
@@ -66,7 +74,8 @@ def stage(bpy, face, resolution, samples):
     cam = bpy.data.objects.new("Camera", cam_data)
     scene.collection.objects.link(cam)
     ang = math.radians(28)
-    cam.location = (target[0] + 0.8 * math.sin(ang), target[1] - 0.8 * math.cos(ang), target[2] + 0.07)
+    dist = 0.5  # close enough that a 360-pixel tile shows the wrinkles
+    cam.location = (target[0] + dist * math.sin(ang), target[1] - dist * math.cos(ang), target[2] + 0.05)
     look_at(cam, target)
     scene.camera = cam
     for name, loc, energy, size in (
@@ -97,11 +106,88 @@ def stage(bpy, face, resolution, samples):
     scene.view_settings.view_transform = "AgX"
 
 
+def write_performance(path: Path, frames: int, fps: float = 24.0) -> None:
+    """A Live Link Face take (60 fps timecodes) of a short performance: smile, brows up, squint, frown, jaw."""
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_blender_live import LIVE_LINK_HEADER
+
+    cols = LIVE_LINK_HEADER.split(",")
+    n = int(frames / fps * 60)
+    t = np.linspace(0.0, 1.0, n)
+
+    def bump(c, w):
+        return np.exp(-0.5 * ((t - c) / w) ** 2)
+
+    curves = {
+        "MouthSmileLeft": bump(0.2, 0.07),
+        "MouthSmileRight": bump(0.2, 0.07),
+        "CheekSquintLeft": 0.6 * bump(0.2, 0.07),
+        "CheekSquintRight": 0.6 * bump(0.2, 0.07),
+        "BrowInnerUp": bump(0.45, 0.06),
+        "BrowOuterUpLeft": bump(0.45, 0.06),
+        "BrowOuterUpRight": bump(0.45, 0.06),
+        "EyeSquintLeft": 0.8 * bump(0.65, 0.05),
+        "EyeSquintRight": 0.8 * bump(0.65, 0.05),
+        "BrowDownLeft": bump(0.65, 0.05),
+        "BrowDownRight": bump(0.65, 0.05),
+        "NoseSneerLeft": 0.7 * bump(0.65, 0.05),
+        "NoseSneerRight": 0.7 * bump(0.65, 0.05),
+        "MouthFrownLeft": bump(0.85, 0.05),
+        "MouthFrownRight": bump(0.85, 0.05),
+        "JawOpen": 0.5 * bump(0.85, 0.05),
+        "EyeBlinkLeft": bump(0.33, 0.01),
+        "EyeBlinkRight": bump(0.33, 0.01),
+    }
+    lines = [LIVE_LINK_HEADER]
+    for i in range(n):
+        sec, frame = divmod(i, 60)
+        tc = f"12:00:{sec:02d}:{frame:02d}.000"
+        vals = [f"{curves[c][i]:.4f}" if c in curves else "0" for c in cols[2:]]
+        lines.append(",".join([tc, "61", *vals]))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def contact_sheet(bpy, out: Path, frames: list[int], face) -> Path:
+    """Render `frames` with Cycles and tile them with captions (frame, age, strongest expression)."""
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    scene = bpy.context.scene
+    tiles = []
+    for f in frames:
+        scene.frame_set(f)
+        scene.render.filepath = str(out / "frames" / f"frame_{f:04d}.png")
+        bpy.ops.render.render(write_still=True)
+        dg = bpy.context.evaluated_depsgraph_get()
+        age = face.evaluated_get(dg).sdvae.age_years
+        keys = face.data.shape_keys.key_blocks
+        top = max(keys[1:], key=lambda kb: kb.value)
+        img = Image.open(scene.render.filepath).convert("RGB")
+        draw = ImageDraw.Draw(img)
+        label = f"frame {f}  age {age:.0f}" + (f"  {top.name} {top.value:.2f}" if top.value > 0.05 else "")
+        draw.rectangle([0, img.height - 22, img.width, img.height], fill=(0, 0, 0))
+        draw.text((6, img.height - 18), label, fill=(235, 235, 235))
+        tiles.append(np.asarray(img))
+    cols = 4
+    rows = (len(tiles) + cols - 1) // cols
+    h, w = tiles[0].shape[:2]
+    sheet = np.zeros((rows * h, cols * w, 3), np.uint8)
+    for i, tile in enumerate(tiles):
+        r, c = divmod(i, cols)
+        sheet[r * h : (r + 1) * h, c * w : (c + 1) * w] = tile
+    path = out / "contact_sheet.png"
+    Image.fromarray(sheet).save(path)
+    return path
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if "bpy" not in sys.modules:  # the bpy module: use a throw-away Blender user folder, never the user's own
         os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="sdvae-demo-"))
     sys.path.insert(0, str(ROOT))
+    import json
     import tomllib
 
     import bpy
@@ -112,27 +198,65 @@ def main(argv=None) -> int:
     log(f"installing and enabling {zip_path.name}")
     enable_extension(bpy, zip_path)
     bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 24, 1.0
     log("building the face (ICT-FaceKit, first run parses the model once)")
     try:
         bpy.ops.sdvae.add_face(subdivision_level=args.subdivision)
-    except RuntimeError as e:  # the operator's ERROR report
-        raise SystemExit(f"could not add the face: {e}") from None
-    face = bpy.context.active_object
-    bpy.ops.sdvae.test_pattern(pattern=args.pattern)
-    from sdvae_addon.detail import mapio
-    from sdvae_addon.detail.patterns import pattern
+        face = bpy.context.active_object
+        bpy.ops.sdvae.generate(source="PRIOR", seed=args.seed)
+        bpy.ops.sdvae.add_control_rig()
+    except RuntimeError as e:  # the operators' ERROR reports
+        raise SystemExit(f"could not build the face: {e}") from None
+    log(f"details from the default checkpoint ({len(face.sdvae.identity_code)}-d identity, seed {args.seed})")
+    ctrl = face.sdvae.controller
+    from bl_ext.user_default.sdvae.bridge import live, rig
 
-    mapio.write_exr(args.out / "test_pattern.exr", pattern(args.pattern, face.sdvae.image.size[0]))
+    rig.set_keyframes(ctrl, '["age"]', [1, args.frames], [20.0, 70.0])
+    take = args.out / "performance.csv"
+    write_performance(take, args.frames)
+    bpy.ops.sdvae.import_expression(filepath=str(take), start_frame=1, source_fps=60.0, set_frame_range=False)
+    scene.frame_start, scene.frame_end = 1, args.frames
+    log(f"animated: age 20 -> 70 and {take.name} on {ctrl.name}, frames 1-{args.frames}")
     stage(bpy, face, args.resolution, args.samples)
-    bpy.context.preferences.filepaths.save_version = 0  # no demo.blend1 backups
+    scene.frame_set(1)
+    bpy.context.preferences.filepaths.save_version = 0  # no .blend1 backups
     blend = args.out / "demo.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     log(f"saved {blend}")
-    log(f"rendering {args.resolution}x{args.resolution}, {args.samples} samples (Cycles, CPU)")
     t = time.perf_counter()
-    bpy.context.scene.render.filepath = str(args.out / "preview.png")
-    bpy.ops.render.render(write_still=True)
-    log(f"rendered {args.out / 'preview.png'} in {time.perf_counter() - t:.1f} s")
+    maps = args.out / "maps"
+    bpy.ops.sdvae.bake_sequence(directory=str(maps), prefix="detail_", png16=False, normal="NONE")
+    log(f"baked {args.frames} EXR maps into {maps} in {time.perf_counter() - t:.1f} s")
+    step = max(1, (args.frames - 1) // (args.sheet_frames - 1))
+    frames = [min(args.frames, 1 + i * step) for i in range(args.sheet_frames)]
+    t = time.perf_counter()
+    sheet = contact_sheet(bpy, args.out, frames, face)
+    log(
+        f"rendered {len(frames)} frames ({args.resolution}², {args.samples} spp, Cycles CPU) -> {sheet} "
+        f"in {time.perf_counter() - t:.1f} s"
+    )
+    scene.frame_set(1)
+    from bl_ext.user_default.sdvae.operators import bake
+
+    rt, z, _, age = live.state(face)
+    bpy.ops.sdvae.bake_wrinkle_maps(age_key=70.0, measure=False)
+    from sdvae_addon.detail import wrinkle_set
+
+    ws = wrinkle_set.build(lambda c, a: rt.decode(z, c, a), rt.expression_names, age, 70.0)
+    err = bake.measure_blend_error(bpy.context, face, ws, rt, z)
+    err.update(
+        groups=len(ws.deltas),
+        age_neutral=age,
+        age_key=70.0,
+        map_rms_mm=float(np.sqrt(np.mean(ws.neutral[np.abs(ws.neutral) > 0] ** 2))),
+    )
+    (args.out / "wrinkle_error.json").write_text(json.dumps(err, indent=2) + "\n")
+    bpy.ops.wm.save_as_mainfile(filepath=str(args.out / "demo_wrinkle_maps.blend"))
+    log(
+        f"wrinkle-map set: RMSE {err['rmse_mm']:.4f} mm against exact decoding over the animation "
+        f"(max {err['max_abs_mm']:.3f} mm; maps' RMS {err['map_rms_mm']:.3f} mm) -> demo_wrinkle_maps.blend"
+    )
     return 0
 
 
