@@ -281,8 +281,29 @@ def on_depsgraph_update_post(scene, depsgraph=None):
         refresh_scene(scene, depsgraph)
 
 
+_MSGBUS_OWNER = object()
+
+
+def _on_shape_key_value():
+    """A shape-key slider moved in the UI: the message bus tells before the depsgraph evaluates, so the map is
+    written first and the mesh is evaluated once (depsgraph_update_post stays the fallback; equal states never
+    decode twice)."""
+    context = bpy.context
+    scene = getattr(context, "scene", None)
+    if scene is not None:
+        refresh_scene(scene)
+
+
+def subscribe_msgbus() -> None:
+    bpy.msgbus.clear_by_owner(_MSGBUS_OWNER)
+    bpy.msgbus.subscribe_rna(
+        key=(bpy.types.ShapeKey, "value"), owner=_MSGBUS_OWNER, args=(), notify=_on_shape_key_value
+    )
+
+
 @persistent
 def on_load_post(*_args):
+    subscribe_msgbus()  # file loads clear message-bus subscriptions
     _LAST.clear()
     _ERRORS.clear()
     scene = bpy.context.scene
@@ -309,6 +330,7 @@ HANDLERS = (
 
 
 def register_handlers() -> None:
+    subscribe_msgbus()
     for name, fn in HANDLERS:
         lst = getattr(bpy.app.handlers, name)
         for h in [h for h in lst if _same(h, fn)]:
@@ -317,6 +339,7 @@ def register_handlers() -> None:
 
 
 def unregister_handlers() -> None:
+    bpy.msgbus.clear_by_owner(_MSGBUS_OWNER)
     for name, fn in HANDLERS:
         lst = getattr(bpy.app.handlers, name)
         for h in [h for h in lst if _same(h, fn)]:

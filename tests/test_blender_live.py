@@ -3,6 +3,7 @@ performance import, bake, wrinkle-map sets, save/reopen, and generating without 
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import subprocess
@@ -363,3 +364,32 @@ def test_generates_without_torch(extension_zip, tmp_path):
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "BACKEND onnxruntime NOTORCH" in out.stdout
+
+
+def test_animation_render_sees_each_frames_map(clean_scene, addon, rt, tmp_path):
+    """render(animation=True): the map in the image when each frame renders is that frame's exact map."""
+    ob = make_face(addon)
+    z = addon.bridge.live.identity_code(ob)
+    importlib.import_module(addon.__name__ + ".bridge.rig").set_keyframes(ob, "sdvae.age_years", [1, 3], [22.0, 66.0])
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 3
+    scene.render.engine = "CYCLES"
+    scene.cycles.samples = 1
+    scene.render.resolution_x = scene.render.resolution_y = 8
+    scene.render.filepath = str(tmp_path / "r_")
+    cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    seen = {}
+
+    def grab(scn, *_):
+        seen[scn.frame_current] = image_map(addon, ob).copy()
+
+    bpy.app.handlers.render_post.append(grab)
+    try:
+        bpy.ops.render.render(animation=True)
+    finally:
+        bpy.app.handlers.render_post.remove(grab)
+    assert sorted(seen) == [1, 2, 3]
+    for f, age in ((1, 22.0), (2, 44.0), (3, 66.0)):
+        assert np.abs(seen[f] - rt.decode(z, code_of(rt), age)).max() < 1e-5
