@@ -316,7 +316,8 @@ def on_save_pre(*_args):
     for ob in bpy.data.objects:
         if ob.type == "MESH" and ob.sdvae.is_face:
             img = face_object.detail_image(ob)
-            if img is not None and img.has_data:
+            # Pack only what changed since the last pack: re-packing a clean packed image reloads it as empty.
+            if img is not None and img.has_data and (img.is_dirty or img.packed_file is None):
                 img.pack()
 
 

@@ -25,11 +25,18 @@ sys.path.insert(0, str(ROOT / "tools"))
 import wheels  # noqa: E402  (tools/wheels.py)
 
 ORT_VERSION = dict(wheels.PINNED)["onnxruntime"]
+ST_VERSION = dict(wheels.PINNED)["safetensors"]
 EXPECTED = {
     "linux-x64": f"onnxruntime-{ORT_VERSION}-cp311-cp311-manylinux_2_28_x86_64.whl",
     "windows-x64": f"onnxruntime-{ORT_VERSION}-cp311-cp311-win_amd64.whl",
     "macos-arm64": f"onnxruntime-{ORT_VERSION}-cp311-cp311-macosx_14_0_arm64.whl",
 }
+EXPECTED_ST = {  # abi3 wheels: one per platform serves every Python >= 3.8
+    "linux-x64": f"safetensors-{ST_VERSION}-cp38-abi3-manylinux_2_17_x86_64.manylinux2014_x86_64.whl",
+    "windows-x64": f"safetensors-{ST_VERSION}-cp38-abi3-win_amd64.whl",
+    "macos-arm64": f"safetensors-{ST_VERSION}-cp38-abi3-macosx_11_0_arm64.whl",
+}
+ALL_WHEELS = sorted([*EXPECTED.values(), *EXPECTED_ST.values()])
 
 
 def _requirement(name: str) -> str:
@@ -86,18 +93,19 @@ def fake_deps(tmp_path, monkeypatch):
 
 def test_pins_agree_with_requirements(fake_deps):
     deps, _ = fake_deps
-    assert wheels.PINNED == (("onnxruntime", _requirement("onnxruntime")),)  # numpy is Blender's own
+    # numpy is Blender's own
+    assert wheels.PINNED == (("onnxruntime", _requirement("onnxruntime")), ("safetensors", _requirement("safetensors")))
     assert deps.ONNXRUNTIME_VERSION == ORT_VERSION
     assert deps.TORCH_VERSION == _requirement("torch")
     assert set(wheels.PLATFORMS.values()) == set(EXPECTED)
 
 
 def test_ensure_wheels_skips_what_is_there(tmp_path, monkeypatch):
-    for name in EXPECTED.values():
+    for name in ALL_WHEELS:
         with zipfile.ZipFile(tmp_path / name, "w") as z:
             z.writestr("x", "")
     monkeypatch.setattr(wheels, "_run_pip", lambda cmd: pytest.fail(f"ran pip: {cmd}"))
-    assert [p.name for p in wheels.ensure_wheels(tmp_path)] == sorted(EXPECTED.values())
+    assert [p.name for p in wheels.ensure_wheels(tmp_path)] == ALL_WHEELS
 
 
 def test_ensure_wheels_offline_says_what_to_run(tmp_path, monkeypatch):
@@ -116,12 +124,12 @@ def test_ensure_wheels_offline_says_what_to_run(tmp_path, monkeypatch):
 
 
 def test_zip_bundles_onnxruntime_for_three_platforms(built_zip, wheel_files):
-    assert sorted(p.name for p in wheel_files) == sorted(EXPECTED.values())
+    assert sorted(p.name for p in wheel_files) == ALL_WHEELS
     z = zipfile.ZipFile(built_zip)
     bundled = sorted(n for n in z.namelist() if n.endswith(".whl"))
-    assert bundled == sorted(f"wheels/{n}" for n in EXPECTED.values())  # no numpy, no unused requirements
+    assert bundled == [f"wheels/{n}" for n in ALL_WHEELS]  # no numpy, no unused requirements
     manifest = tomllib.loads(z.read("blender_manifest.toml").decode())
-    assert sorted(manifest["wheels"]) == sorted(f"./wheels/{n}" for n in EXPECTED.values())
+    assert sorted(manifest["wheels"]) == [f"./wheels/{n}" for n in ALL_WHEELS]
     assert sorted(manifest["platforms"]) == sorted(EXPECTED)
     assert "network" in manifest["permissions"]
     committed = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
@@ -140,7 +148,8 @@ def test_blender_accepts_the_wheels_for_each_platform(built_zip, tmp_path):
         assert set(blender_platforms_from_wheel_platform(Path(w).stem.split("-")[-1])) <= set(manifest["platforms"])
     assert python_versions_from_wheels(manifest["wheels"]) == {(3, 11)}
     if sys.platform == "linux" and os.uname().machine == "x86_64":
-        assert _extensions_wheel_filter_for_this_system(manifest["wheels"]) == [f"./wheels/{EXPECTED['linux-x64']}"]
+        picked = sorted(_extensions_wheel_filter_for_this_system(manifest["wheels"]))
+        assert picked == sorted(f"./wheels/{d['linux-x64']}" for d in (EXPECTED, EXPECTED_ST))
 
 
 def test_dev_build_without_wheels(tmp_path):
