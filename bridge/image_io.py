@@ -48,13 +48,12 @@ def _save(img, path: Path, fmt: str, depth: str, mode: str, codec: str | None = 
         with atomic_path(path, suffix=path.suffix) as tmp:
             img.save_render(str(tmp), scene=scene)
     finally:
+        settings.file_format = saved.pop("file_format")  # first: depth and mode are checked against the format
         for k, v in saved.items():
-            if k != "file_format":
-                try:
-                    setattr(settings, k, v)
-                except TypeError:
-                    pass
-        settings.file_format = saved["file_format"]
+            try:
+                setattr(settings, k, v)
+            except TypeError:
+                pass
     return path
 
 

@@ -137,7 +137,7 @@ def _predict(idb, path: str, current: float, frame: float) -> float:
     fcd = _driver(idb, path)
     if fcd is not None and not fcd.mute:
         d = fcd.driver
-        if len(d.variables) != 1 or len(fcd.keyframe_points) or len(fcd.modifiers):
+        if len(d.variables) != 1:
             raise _Unpredictable
         var = d.variables[0]
         if var.type != "SINGLE_PROP" or not (
@@ -150,10 +150,13 @@ def _predict(idb, path: str, current: float, frame: float) -> float:
         name = tgt.data_path[2:-2]
         fc = _fcurve(tgt.id, tgt.data_path)
         if fc is not None and not fc.mute:
-            return fc.evaluate(frame)
-        if name not in tgt.id.keys():
+            value = fc.evaluate(frame)
+        elif name in tgt.id.keys():
+            value = float(tgt.id[name])
+        else:
             raise _Unpredictable
-        return float(tgt.id[name])
+        # A driver F-curve with keys or modifiers maps the expression's value through itself.
+        return fcd.evaluate(value) if len(fcd.keyframe_points) or len(fcd.modifiers) else value
     fc = _fcurve(idb, path)
     if fc is not None and not fc.mute:
         return fc.evaluate(frame)
@@ -221,12 +224,34 @@ def refresh(ob, depsgraph=None, force: bool = False, frame: float | None = None)
     before = rt.decodes
     m = rt.decode(z, code, age)
     STATS["decodes"] += rt.decodes - before
-    face_object.write_map(face_object.detail_image(ob), m, pack=False)
+    face_object.write_map(own_image(ob), m, pack=False)
     _LAST[uid] = key
     STATS["writes"] += 1
     _ERRORS.pop(uid, None)
     STATS["last_ms"] = (time.perf_counter() - t0) * 1e3
     return True
+
+
+def own_image(ob):
+    """The face's detail image, copied first when another face uses the same one (a duplicated face shares its
+    image and texture with the original, and the two would overwrite each other's maps)."""
+    img = face_object.detail_image(ob)
+    others = [
+        o
+        for o in bpy.data.objects
+        if o is not ob and o.type == "MESH" and o.sdvae.is_face and face_object.detail_image(o) == img
+    ]
+    if not others:
+        return img
+    copy = img.copy()
+    copy.name = f"{ob.name} detail"
+    ob.sdvae.image = copy
+    mod = ob.modifiers.get(face_object.DISPLACE_NAME)
+    if mod is not None and mod.texture is not None:
+        tex = mod.texture.copy()
+        tex.image = copy
+        mod.texture = tex
+    return copy
 
 
 def scene_enabled(scene) -> bool:
@@ -243,8 +268,8 @@ def refresh_scene(scene, depsgraph=None, force: bool = False, frame: float | Non
             continue
         try:
             n += refresh(ob, depsgraph, force, frame)
-        except SdvaeError as e:
-            _ERRORS[ob.session_uid] = str(e)
+        except Exception as e:  # noqa: BLE001 - a handler must never raise into Blender; the panel shows it
+            _ERRORS[ob.session_uid] = str(e) if isinstance(e, SdvaeError) else f"{type(e).__name__}: {e}"
             log.warning("SDVAE details of %s: %s", ob.name, e)
     return n
 
@@ -312,6 +337,14 @@ def on_load_post(*_args):
 
 
 @persistent
+def on_render_init(scene, *_args):
+    # Handlers write the detail images from the render thread: lock the interface so the viewport does not read
+    # them meanwhile (Blender's advice for handlers that change data during renders).
+    if any(o.type == "MESH" and o.sdvae.is_face for o in scene.objects):
+        scene.render.use_lock_interface = True
+
+
+@persistent
 def on_save_pre(*_args):
     for ob in bpy.data.objects:
         if ob.type == "MESH" and ob.sdvae.is_face:
@@ -326,6 +359,7 @@ HANDLERS = (
     ("frame_change_post", on_frame_change_post),
     ("depsgraph_update_post", on_depsgraph_update_post),
     ("load_post", on_load_post),
+    ("render_init", on_render_init),
     ("save_pre", on_save_pre),
 )
 

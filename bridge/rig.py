@@ -67,6 +67,7 @@ def fcurves_of(idb):
 def _add_driver(idb, data_path: str, target_id, target_path: str, id_type: str = "OBJECT", expression="var"):
     idb.driver_remove(data_path)
     fcd = idb.driver_add(data_path)
+    _plain(fcd)
     d = fcd.driver
     d.type = "SCRIPTED"
     v = d.variables.new()
@@ -77,6 +78,40 @@ def _add_driver(idb, data_path: str, target_id, target_path: str, id_type: str =
     v.targets[0].data_path = target_path
     d.expression = expression
     return fcd
+
+
+def _plain(fcd) -> None:
+    """Python's driver_add maps the driver's value through a (0, 0)-(1, 1) curve, which rounds (0.5 -> 0.49999994);
+    without keys or modifiers the driven value is the expression's, exactly."""
+    for m in list(fcd.modifiers):
+        fcd.modifiers.remove(m)
+    while len(fcd.keyframe_points):
+        fcd.keyframe_points.remove(fcd.keyframe_points[0])
+
+
+def _take_animation(idb, data_path: str, ctrl, prop: str) -> bool:
+    """Move the F-curve animating idb.data_path onto ctrl[prop] (so a driver from ctrl keeps the animation)."""
+    from bpy_extras import anim_utils
+
+    ad = idb.animation_data
+    if ad is None or ad.action is None:
+        return False
+    bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    fc = bag.fcurves.find(data_path) if bag is not None else None
+    if fc is None or not len(fc.keyframe_points):
+        return False
+    co = np.empty(2 * len(fc.keyframe_points), np.float32)
+    fc.keyframe_points.foreach_get("co", co)
+    interp = np.empty(len(fc.keyframe_points), np.int32)
+    fc.keyframe_points.foreach_get("interpolation", interp)
+    new = fcurve_for(ctrl, f'["{prop}"]', frame=float(co[0]))
+    new.keyframe_points.clear()
+    new.keyframe_points.add(len(interp))
+    new.keyframe_points.foreach_set("co", co)
+    new.keyframe_points.foreach_set("interpolation", interp)
+    new.update()
+    bag.fcurves.remove(fc)
+    return True
 
 
 def expression_names(ob) -> list[str]:
@@ -113,8 +148,11 @@ def add_control_rig(context, ob) -> bpy.types.Object:
         for coll in ob.users_collection[:1] or [context.collection]:
             coll.objects.link(ctrl)
         key = ob.data.shape_keys
+        # Existing keyframes move onto the controller, so the drivers do not silently override them.
         for name in names:
+            _take_animation(key, f'key_blocks["{name}"].value', ctrl, name)
             _add_driver(key, f'key_blocks["{name}"].value', ctrl, f'["{name}"]')
+        _take_animation(ob, "sdvae.age_years", ctrl, AGE_PROP)
         _add_driver(ob, "sdvae.age_years", ctrl, f'["{AGE_PROP}"]')
     except BaseException:
         for block in created:
@@ -196,8 +234,9 @@ def install_wrinkle_material(context, ob, tree, ws) -> list:
     skin = next((m for m in mats if m.name.startswith("SDVAE skin")), mats[0] if mats else None)
     if skin is None:
         raise ShapeError(f"{ob.name} has no material to carry the wrinkle maps")
-    if skin.users > 1:  # the preview materials are shared between faces: each face needs its own maps
+    if not skin.get("sdvae_wrinkles_of") == ob.name:  # the preview materials are shared by name: copy
         own = skin.copy()
+        own["sdvae_wrinkles_of"] = ob.name
         own.name = f"{skin.name} {ob.name}"
         for slot in ob.material_slots:
             if slot.material == skin:
@@ -212,7 +251,9 @@ def install_wrinkle_material(context, ob, tree, ws) -> list:
     disp = nt.nodes.new("ShaderNodeDisplacement")
     disp.name = "SDVAE Wrinkles Displacement"
     disp.inputs["Midlevel"].default_value = 0.0
-    disp.inputs["Scale"].default_value = units.displace_strength_per_mm(face_object.scale_length(context.scene))
+    disp.inputs["Scale"].default_value = ob.sdvae.detail_strength * units.displace_strength_per_mm(
+        face_object.scale_length(context.scene)
+    )
     nt.links.new(group.outputs[WRINKLE_OUTPUT], disp.inputs["Height"])
     out = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
     nt.links.new(disp.outputs["Displacement"], out.inputs["Displacement"])
@@ -221,7 +262,9 @@ def install_wrinkle_material(context, ob, tree, ws) -> list:
     for g, keys in ws.groups.items():
         path = f'nodes["{group.name}"].inputs["{g}"].default_value'
         nt.driver_remove(path)
-        d = nt.driver_add(path).driver
+        fcd = nt.driver_add(path)
+        _plain(fcd)
+        d = fcd.driver
         d.type = "SCRIPTED"
         names = []
         for j, k in enumerate(keys):
@@ -235,21 +278,23 @@ def install_wrinkle_material(context, ob, tree, ws) -> list:
         d.expression = names[0] if len(names) == 1 else f"max({', '.join(names)})"
     path = f'nodes["{group.name}"].inputs["age"].default_value'
     nt.driver_remove(path)
-    d = nt.driver_add(path).driver
+    ctrl = ob.sdvae.controller
+    if ctrl is None or AGE_PROP not in ctrl.keys():
+        # The add-on's age property does not exist where the add-on is not installed: without a control rig
+        # (a plain custom property) the set keeps the current age.
+        group.inputs["age"].default_value = ws.weights(np.zeros(0), (), ob.sdvae.age_years)["age"]
+        return [skin]
+    fcd = nt.driver_add(path)
+    _plain(fcd)
+    d = fcd.driver
     d.type = "SCRIPTED"
     v = d.variables.new()
     v.name = "age"
     v.type = "SINGLE_PROP"
-    ctrl = ob.sdvae.controller
-    if ctrl is not None and AGE_PROP in ctrl.keys():
-        v.targets[0].id_type = "OBJECT"
-        v.targets[0].id = ctrl
-        v.targets[0].data_path = f'["{AGE_PROP}"]'
-    else:
-        v.targets[0].id_type = "OBJECT"
-        v.targets[0].id = ob
-        v.targets[0].data_path = "sdvae.age_years"
-    d.expression = f"(age - {ws.age_neutral:g}) / {ws.age_key - ws.age_neutral:g}"
+    v.targets[0].id_type = "OBJECT"
+    v.targets[0].id = ctrl
+    v.targets[0].data_path = f'["{AGE_PROP}"]'
+    d.expression = f"(age - {ws.age_neutral!r}) / {ws.age_key - ws.age_neutral!r}"
     return [skin]
 
 

@@ -136,15 +136,17 @@ class SDVAE_OT_bake_sequence(_BakeOptions, bpy.types.Operator):
         frames = range(scene.frame_start, scene.frame_end + 1)
         wm = context.window_manager
         here = scene.frame_current
-        texel = _texel_mm(context, live.runtime(ob.sdvae.checkpoint).size) if self.normal != "NONE" else None
         written = []
         wm.progress_begin(0, len(frames))
         try:
+            texel = _texel_mm(context, live.runtime(ob.sdvae.checkpoint).size) if self.normal != "NONE" else None
+            strength = np.float32(ob.sdvae.detail_strength)
             for i, f in enumerate(frames):
-                scene.frame_set(f)  # the frame handler writes this frame's map
-                live.refresh(ob, context.evaluated_depsgraph_get())
+                scene.frame_set(f)
+                # The exact map of this frame's evaluated state (also when live details are off).
+                m = live.compute_map(ob, context.evaluated_depsgraph_get()) * strength
                 stem = folder / f"{self.prefix}{f:04d}"
-                written += write_maps(context, current_map(ob), stem, self.exr, self.png16, self.normal, texel)
+                written += write_maps(context, m, stem, self.exr, self.png16, self.normal, texel)
                 wm.progress_update(i + 1)
         except (SdvaeError, OSError) as e:
             self.report({"ERROR"}, f"{e} (wrote {len(written)} files)")
@@ -194,10 +196,12 @@ class SDVAE_OT_bake_wrinkle_maps(bpy.types.Operator):
         except SdvaeError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
-        if self.replace_modifier:
-            mod = ob.modifiers.get(face_object.DISPLACE_NAME)
-            if mod is not None:
-                mod.show_viewport = mod.show_render = False
+        mod = ob.modifiers.get(face_object.DISPLACE_NAME)
+        if self.replace_modifier and mod is not None:
+            mod.show_viewport = mod.show_render = False
+            ob.sdvae.live = False  # nothing reads the live map now: do not decode for it
+        elif mod is not None and mod.show_render:
+            self.report({"WARNING"}, "The Displace modifier is still on: renders get the details twice")
         msg = f"Wrinkle maps: neutral + {len(ws.deltas)} groups + age, drivers on {ob.name}'s shape keys"
         if self.measure:
             err = measure_blend_error(context, ob, ws, rt, z)

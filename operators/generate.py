@@ -49,12 +49,17 @@ class SDVAE_OT_generate(bpy.types.Operator):
     def poll(cls, context):
         return face_poll(cls, context)
 
+    filter_glob: StringProperty(default="*.exr;*.png", options={"HIDDEN"})
+
     def invoke(self, context, event):
-        ob = context.active_object
-        self.seed = ob.sdvae.seed
-        self.strength = ob.sdvae.detail_strength
-        if len(ob.sdvae.identity_code) and self.source == "PRIOR":
-            self.seed = ob.sdvae.seed
+        props = context.active_object.sdvae
+        if not self.properties.is_property_set("seed"):
+            self.seed = props.seed
+        if not self.properties.is_property_set("strength"):
+            self.strength = props.detail_strength
+        if self.source == "FILE" and not self.filepath:
+            context.window_manager.fileselect_add(self)
+            return {"RUNNING_MODAL"}
         return self.execute(context)
 
     def execute(self, context):

@@ -110,8 +110,7 @@ def write_performance(path: Path, frames: int, fps: float = 24.0) -> None:
     """A Live Link Face take (60 fps timecodes) of a short performance: smile, brows up, squint, frown, jaw."""
     import numpy as np
 
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_blender_live import LIVE_LINK_HEADER
+    from sdvae_addon.animation.performance import LIVE_LINK_HEADER
 
     cols = LIVE_LINK_HEADER.split(",")
     n = int(frames / fps * 60)

@@ -143,17 +143,7 @@ def test_control_rig_drives_shape_keys_and_age(clean_scene, addon, rt):
         bpy.ops.sdvae.add_control_rig()
 
 
-LIVE_LINK_HEADER = (
-    "Timecode,BlendShapeCount,EyeBlinkLeft,EyeLookDownLeft,EyeLookInLeft,EyeLookOutLeft,EyeLookUpLeft,"
-    "EyeSquintLeft,EyeWideLeft,EyeBlinkRight,EyeLookDownRight,EyeLookInRight,EyeLookOutRight,EyeLookUpRight,"
-    "EyeSquintRight,EyeWideRight,JawForward,JawRight,JawLeft,JawOpen,MouthClose,MouthFunnel,MouthPucker,"
-    "MouthRight,MouthLeft,MouthSmileLeft,MouthSmileRight,MouthFrownLeft,MouthFrownRight,MouthDimpleLeft,"
-    "MouthDimpleRight,MouthStretchLeft,MouthStretchRight,MouthRollLower,MouthRollUpper,MouthShrugLower,"
-    "MouthShrugUpper,MouthPressLeft,MouthPressRight,MouthLowerDownLeft,MouthLowerDownRight,MouthUpperUpLeft,"
-    "MouthUpperUpRight,BrowDownLeft,BrowDownRight,BrowInnerUp,BrowOuterUpLeft,BrowOuterUpRight,CheekPuff,"
-    "CheekSquintLeft,CheekSquintRight,NoseSneerLeft,NoseSneerRight,TongueOut,HeadYaw,HeadPitch,HeadRoll,"
-    "LeftEyeYaw,LeftEyePitch,LeftEyeRoll,RightEyeYaw,RightEyePitch,RightEyeRoll"
-)
+from sdvae_addon.animation.performance import LIVE_LINK_HEADER  # noqa: E402
 
 
 def write_live_link(path: Path, rows: list[tuple[str, dict]]):
@@ -273,6 +263,8 @@ def test_wrinkle_map_set_reproduces_key_poses(clean_scene, addon, rt):
     ob = make_face(addon)
     z = addon.bridge.live.identity_code(ob)
     ob.sdvae.age_years = 30.0
+    assert bpy.ops.sdvae.add_control_rig() == {"FINISHED"}  # the age then drives the set without the add-on
+    ctrl = ob.sdvae.controller
     assert bpy.ops.sdvae.bake_wrinkle_maps(age_key=70.0, measure=False) == {"FINISHED"}
     rig = addon.bridge.rig
     node = next(
@@ -293,10 +285,11 @@ def test_wrinkle_map_set_reproduces_key_poses(clean_scene, addon, rt):
     poses.append(({}, 70.0))
     for pose, age in poses:
         for kb in keys[1:]:
-            kb.value = pose.get(kb.name, 0.0)
-        ob.sdvae.age_years = age
-        ob.data.shape_keys.update_tag()
+            ctrl[kb.name] = pose.get(kb.name, 0.0)
+        ctrl["age"] = age
+        ctrl.update_tag()
         scene.frame_set(scene.frame_current)  # drivers run
+        assert ob.sdvae.age_years == pytest.approx(age)
         weights = rig.group_weights(ob)
         blended = _evaluate_wrinkle_group(tree, weights)
         exact = rt.decode(z, code_of(rt, **pose), age)
@@ -393,3 +386,29 @@ def test_animation_render_sees_each_frames_map(clean_scene, addon, rt, tmp_path)
     assert sorted(seen) == [1, 2, 3]
     for f, age in ((1, 22.0), (2, 44.0), (3, 66.0)):
         assert np.abs(seen[f] - rt.decode(z, code_of(rt), age)).max() < 1e-5
+
+
+def test_control_rig_takes_over_existing_keyframes_and_predicts(clean_scene, addon, rt):
+    ob = make_face(addon)
+    live = addon.bridge.live
+    z = live.identity_code(ob)
+    ob.sdvae.age_years = 24.0
+    ob.sdvae.keyframe_insert("age_years", frame=1)
+    ob.sdvae.age_years = 64.0
+    ob.sdvae.keyframe_insert("age_years", frame=11)
+    assert bpy.ops.sdvae.add_control_rig() == {"FINISHED"}
+    ctrl = ob.sdvae.controller
+    rig = importlib.import_module(addon.__name__ + ".bridge.rig")
+    assert '["age"]' in {fc.data_path for fc in rig.fcurves_of(ctrl)}  # the animation moved to the controller
+    scene = bpy.context.scene
+    writes = live.STATS["writes"]
+    scene.frame_set(11)
+    assert np.abs(image_map(addon, ob) - rt.decode(z, code_of(rt), 64.0)).max() < 1e-5
+    assert live.STATS["writes"] == writes + 1  # predicted in frame_change_pre: one write, one evaluation
+    # A duplicated face gets its own image instead of overwriting the original's.
+    dup = ob.copy()
+    scene.collection.objects.link(dup)
+    live.set_identity_code(dup, rt.sample(11))
+    live.refresh(dup, force=True)
+    assert dup.sdvae.image != ob.sdvae.image
+    assert np.abs(image_map(addon, ob) - rt.decode(z, code_of(rt), 64.0)).max() < 1e-5

@@ -30,6 +30,18 @@ log = logging.getLogger(__name__)
 STANDARD_FPS = (24, 25, 30, 48, 50, 60)  # the capture rates an inferred rate is rounded up to
 DEFAULT_FPS = 30.0  # the rate of frame numbers in plain files that do not state one
 _DAY_S = 86400.0
+# The header Live Link Face (iOS) writes: timecode, count, ARKit's 52 blendshapes, head and eye rotations.
+LIVE_LINK_HEADER = (
+    "Timecode,BlendShapeCount,EyeBlinkLeft,EyeLookDownLeft,EyeLookInLeft,EyeLookOutLeft,EyeLookUpLeft,"
+    "EyeSquintLeft,EyeWideLeft,EyeBlinkRight,EyeLookDownRight,EyeLookInRight,EyeLookOutRight,EyeLookUpRight,"
+    "EyeSquintRight,EyeWideRight,JawForward,JawRight,JawLeft,JawOpen,MouthClose,MouthFunnel,MouthPucker,"
+    "MouthRight,MouthLeft,MouthSmileLeft,MouthSmileRight,MouthFrownLeft,MouthFrownRight,MouthDimpleLeft,"
+    "MouthDimpleRight,MouthStretchLeft,MouthStretchRight,MouthRollLower,MouthRollUpper,MouthShrugLower,"
+    "MouthShrugUpper,MouthPressLeft,MouthPressRight,MouthLowerDownLeft,MouthLowerDownRight,MouthUpperUpLeft,"
+    "MouthUpperUpRight,BrowDownLeft,BrowDownRight,BrowInnerUp,BrowOuterUpLeft,BrowOuterUpRight,CheekPuff,"
+    "CheekSquintLeft,CheekSquintRight,NoseSneerLeft,NoseSneerRight,TongueOut,HeadYaw,HeadPitch,HeadRoll,"
+    "LeftEyeYaw,LeftEyePitch,LeftEyeRoll,RightEyeYaw,RightEyePitch,RightEyeRoll"
+)
 _TIMECODE = re.compile(r"^(\d{1,2}):(\d{2}):(\d{2})[:;](\d{1,3})(\.\d*)?$")
 _TIMECODE_FORMAT = "HH:MM:SS:FF.fff (e.g. 10:24:33:12.345: FF is the frame at the capture rate, .fff a sub-frame)"
 _LIVE_LINK_META = ("timecode", "blendshapecount")  # Live Link columns that are neither mapped nor "ignored"

@@ -52,7 +52,7 @@ class WrinkleSet:
     def weights(self, code: np.ndarray, names: tuple[str, ...], age_years: float) -> dict[str, float]:
         """The driver values: each group's max key value, and the age weight."""
         index = {n: k for k, n in enumerate(names)}
-        w = {g: float(max(code[index[n]] for n in keys)) for g, keys in self.groups.items()}
+        w = {g: float(max(code[index[n]] for n in keys)) for g, keys in self.groups.items()} if len(names) else {}
         w["age"] = (float(age_years) - self.age_neutral) / (self.age_key - self.age_neutral)
         return w
 
