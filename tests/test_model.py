@@ -156,6 +156,27 @@ def test_training_lowers_the_loss(tiny_corpus, tmp_path):
     assert out[-1]["val_rmse_mm"] > 0 and (tmp_path / "run" / "curves.png").stat().st_size > 1000
 
 
+def test_validation_identities_and_best_checkpoint(tiny_corpus, tmp_path):
+    from sdvae_addon.corpus.store import Corpus
+    from sdvae_addon.model import checkpoint
+    from sdvae_addon.model.train import split_validation
+
+    corpus = Corpus(tiny_corpus)
+    rows = corpus.indices("train")
+    fit, val = split_validation(corpus, rows, 2, seed=0)
+    assert len(np.unique(corpus.identity[val])) == 2 and len(fit) + len(val) == len(rows)
+    assert not set(corpus.identity[val]) & set(corpus.identity[fit])  # whole identities held out
+    assert not set(corpus.identity[val]) & set(corpus.identity[corpus.indices("test")])  # test stays unseen
+    cfg = TrainConfig(steps=12, batch=4, val_every=3, ckpt_every=12, bf16=False, val_identities=2)
+    hist = list(train(tiny_corpus, tmp_path / "run", TINY, cfg))
+    vals = [(h["step"], h["val_rmse_mm"]) for h in hist if "val_rmse_mm" in h]
+    best_step, best_val = min(vals, key=lambda sv: sv[1])
+    best = checkpoint.load(tmp_path / "run")  # a run folder means its best checkpoint
+    assert best.path.name == "best.safetensors"
+    assert best.train_state["step"] == best_step and best.train_state["val_rmse_mm"] == pytest.approx(best_val)
+    assert checkpoint.load(tmp_path / "run" / "checkpoint.safetensors").train_state["step"] == 12
+
+
 def test_resume_continues_at_the_same_step_with_the_same_result(tiny_corpus, tmp_path):
     cfg = TrainConfig(steps=8, batch=4, val_every=100, ckpt_every=4, bf16=False)
     straight = list(train(tiny_corpus, tmp_path / "a", TINY, cfg))

@@ -17,7 +17,8 @@ from ..paths import atomic_path
 
 FORMAT = "sdvae-checkpoint"
 FORMAT_VERSION = "1"
-CHECKPOINT_FILE = "checkpoint.safetensors"
+CHECKPOINT_FILE = "checkpoint.safetensors"  # a run's latest state (resume from it)
+BEST_FILE = "best.safetensors"  # a run's best validation checkpoint (what a run folder means elsewhere)
 PACKAGE_CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 
 
@@ -36,7 +37,7 @@ def resolve(name_or_path: str | os.PathLike) -> Path:
     """A checkpoint file from a name shipped with the package ("default"), a file, or a run folder."""
     p = Path(name_or_path).expanduser()
     if p.is_dir():
-        p = p / CHECKPOINT_FILE
+        p = p / BEST_FILE if (p / BEST_FILE).is_file() else p / CHECKPOINT_FILE
     elif not p.exists() and not p.suffix:
         shipped = PACKAGE_CHECKPOINTS / f"{name_or_path}.safetensors"
         if shipped.exists():

@@ -112,10 +112,14 @@ def cmd_prior(args) -> int:
     import numpy as np
 
     from ..corpus.store import Corpus
+    from ..errors import CheckpointError
     from ..model import checkpoint
     from ..model.prior import fit_gmm
 
-    loaded = checkpoint.load(args.run, with_optimizer=True)
+    try:
+        loaded = checkpoint.load(args.run, with_optimizer=True)
+    except CheckpointError:  # a run's best.safetensors holds no optimizer state
+        loaded = checkpoint.load(args.run)
     corpus = Corpus(args.data)
     rows = corpus.indices("train")
     import torch
@@ -126,8 +130,10 @@ def cmd_prior(args) -> int:
             x = torch.from_numpy(corpus.maps(rows[k : k + 64])).float()[:, None]
             codes.append(loaded.model.encode(x)[0].numpy())
     prior = fit_gmm(np.concatenate(codes), components=args.components, seed=args.seed)
-    opt = torch.optim.Adam(loaded.model.parameters())
-    opt.load_state_dict(loaded.optimizer_state)
+    opt = None
+    if loaded.optimizer_state is not None:
+        opt = torch.optim.Adam(loaded.model.parameters())
+        opt.load_state_dict(loaded.optimizer_state)
     checkpoint.save(
         loaded.path, loaded.model, optimizer=opt, train_state=loaded.train_state, prior=prior, meta=loaded.meta
     )

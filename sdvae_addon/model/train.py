@@ -47,6 +47,9 @@ class TrainConfig:
     val_every: int = 500
     ckpt_every: int = 500
     val_maps: int = 240
+    # Identities held out of the training split for validation and model selection (the test split stays unseen:
+    # `eval` reports on it). The checkpoint with the lowest validation RMSE is kept as best.safetensors.
+    val_identities: int = 30
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -125,6 +128,16 @@ def losses(model, maps, codes, ages_norm, step: int, cfg: TrainConfig, generator
     return total, stats
 
 
+def split_validation(corpus, train_rows: np.ndarray, n_identities: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(training rows, validation rows): `n_identities` seeded training identities become the validation set."""
+    ids = np.unique(corpus.identity[train_rows])
+    if n_identities <= 0 or len(ids) <= n_identities:
+        return train_rows, np.zeros(0, dtype=train_rows.dtype)
+    held = np.random.default_rng([seed, 0x7A1]).choice(ids, size=n_identities, replace=False)
+    is_val = np.isin(corpus.identity[train_rows], held)
+    return train_rows[~is_val], train_rows[is_val]
+
+
 def face_mask(corpus, rows: np.ndarray) -> np.ndarray:
     """(H, W) bool: texels that are non-zero in any of the given maps (the detail maps' face region)."""
     acc = np.zeros((corpus.size, corpus.size), bool)
@@ -172,7 +185,7 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
     if corpus.code.shape[1] != model_config.expressions:
         raise ShapeError(f"the corpus codes have {corpus.code.shape[1]} entries, the model {model_config.expressions}")
     train_rows = corpus.indices("train")
-    test_rows = corpus.indices("test")
+    train_rows, val_rows = split_validation(corpus, train_rows, cfg.val_identities, cfg.seed)
     if len(train_rows) < cfg.batch:
         raise InputFileError(f"{data}: only {len(train_rows)} training maps, fewer than one batch of {cfg.batch}")
     out = Path(out)
@@ -205,7 +218,8 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
 
         model = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
     mask = face_mask(corpus, train_rows)
-    val_rows = np.sort(test_rows)[: cfg.val_maps] if len(test_rows) else np.sort(train_rows)[: cfg.val_maps]
+    val_rows = np.sort(val_rows)[: cfg.val_maps] if len(val_rows) else np.sort(train_rows)[: cfg.val_maps]
+    best = min((h["val_rmse_mm"] for h in history if "val_rmse_mm" in h), default=math.inf)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         np.save(out / "face_mask.npy", mask)
@@ -231,6 +245,12 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
             world,
             _meta(corpus, data),
         )
+
+    def save_best(at_step: int, val: float) -> None:
+        state = {"step": at_step, "val_rmse_mm": val, "samples": at_step * cfg.batch * world, "train": cfg.to_dict()}
+        state["world_size"] = world
+        state["elapsed_s"] = elapsed0 + time.perf_counter() - t0
+        checkpoint.save(out / checkpoint.BEST_FILE, net, train_state=state, meta=_meta(corpus, data))
 
     net.train()
     step = start
@@ -259,6 +279,9 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
             row["val_rmse_mm"] = validate(model, corpus, val_rows, mask)
         if rank == 0:
             history.append(row)
+        if rank == 0 and row.get("val_rmse_mm", math.inf) < best:
+            best = row["val_rmse_mm"]
+            save_best(done, best)
         if rank == 0 and (done % cfg.ckpt_every == 0 or done == cfg.steps):
             save(done)
         yield row
@@ -267,14 +290,17 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
         return
     # Stopped by the time budget: checkpoint where we are, with a validation figure.
     if rank == 0:
+        val = validate(model, corpus, val_rows, mask)
         history.append(
             {
                 "step": step,
-                "val_rmse_mm": validate(model, corpus, val_rows, mask),
+                "val_rmse_mm": val,
                 "samples": step * cfg.batch * world,
                 "elapsed_s": elapsed0 + time.perf_counter() - t0,
             }
         )
+        if val < best:
+            save_best(step, val)
         save(step)
 
 
