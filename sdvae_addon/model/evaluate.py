@@ -224,13 +224,29 @@ def evaluate(run, data, out_dir, sweep=(), without=None, latent_sizes=None, face
 
 
 def _budget(loaded) -> dict:
+    """Training budget of a run: its whole length, and for a run's best checkpoint the step that was selected."""
+    from .checkpoint import BEST_FILE, CHECKPOINT_FILE
+
     st = loaded.train_state
-    return {
+    out = {
         "minutes": round(float(st.get("elapsed_s", 0)) / 60, 1),
         "samples": int(st.get("samples", 0)),
         "steps": int(st.get("step", 0)),
         "world_size": int(st.get("world_size", 1)),
     }
+    last = loaded.path.with_name(CHECKPOINT_FILE)
+    if loaded.path.name == BEST_FILE and last.is_file():
+        from ..runtime import read_info
+
+        whole = read_info(last).train_state
+        out.update(
+            selected_step=out["steps"],
+            selected_val_rmse_mm=st.get("val_rmse_mm"),
+            minutes=round(float(whole.get("elapsed_s", 0)) / 60, 1),
+            samples=int(whole.get("samples", 0)),
+            steps=int(whole.get("step", 0)),
+        )
+    return out
 
 
 def markdown(r: dict) -> str:
