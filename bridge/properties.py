@@ -14,8 +14,6 @@ from bpy.props import (
 
 ADDON_PACKAGE = __package__.rpartition(".")[0]  # bl_ext.<repo>.sdvae: never hard-coded
 
-AGE_MIN_TRAINED, AGE_MAX_TRAINED = 16.0, 68.0
-
 
 def _update_subdivision(self, context):
     from .face_object import set_subdivision

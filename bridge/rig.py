@@ -64,18 +64,21 @@ def fcurves_of(idb):
 # --- control rig ------------------------------------------------------------------------------------------------
 
 
-def _add_driver(idb, data_path: str, target_id, target_path: str, id_type: str = "OBJECT", expression="var"):
+def _add_driver(idb, data_path: str, variables, expression: str = "var"):
+    """A scripted driver on idb.data_path (replacing any): `variables` are (name, id_type, id, data_path) of
+    single-property targets; the value is exactly `expression` (no mapping curve)."""
     idb.driver_remove(data_path)
     fcd = idb.driver_add(data_path)
     _plain(fcd)
     d = fcd.driver
     d.type = "SCRIPTED"
-    v = d.variables.new()
-    v.name = "var"
-    v.type = "SINGLE_PROP"
-    v.targets[0].id_type = id_type
-    v.targets[0].id = target_id
-    v.targets[0].data_path = target_path
+    for name, id_type, target_id, target_path in variables:
+        v = d.variables.new()
+        v.name = name
+        v.type = "SINGLE_PROP"
+        v.targets[0].id_type = id_type
+        v.targets[0].id = target_id
+        v.targets[0].data_path = target_path
     d.expression = expression
     return fcd
 
@@ -151,9 +154,9 @@ def add_control_rig(context, ob) -> bpy.types.Object:
         # Existing keyframes move onto the controller, so the drivers do not silently override them.
         for name in names:
             _take_animation(key, f'key_blocks["{name}"].value', ctrl, name)
-            _add_driver(key, f'key_blocks["{name}"].value', ctrl, f'["{name}"]')
+            _add_driver(key, f'key_blocks["{name}"].value', [("var", "OBJECT", ctrl, f'["{name}"]')])
         _take_animation(ob, "sdvae.age_years", ctrl, AGE_PROP)
-        _add_driver(ob, "sdvae.age_years", ctrl, f'["{AGE_PROP}"]')
+        _add_driver(ob, "sdvae.age_years", [("var", "OBJECT", ctrl, f'["{AGE_PROP}"]')])
     except BaseException:
         for block in created:
             bpy.data.objects.remove(block)
@@ -260,22 +263,10 @@ def install_wrinkle_material(context, ob, tree, ws) -> list:
     skin.displacement_method = "BOTH"
     key = ob.data.shape_keys
     for g, keys in ws.groups.items():
-        path = f'nodes["{group.name}"].inputs["{g}"].default_value'
-        nt.driver_remove(path)
-        fcd = nt.driver_add(path)
-        _plain(fcd)
-        d = fcd.driver
-        d.type = "SCRIPTED"
-        names = []
-        for j, k in enumerate(keys):
-            v = d.variables.new()
-            v.name = f"k{j}"
-            v.type = "SINGLE_PROP"
-            v.targets[0].id_type = "KEY"
-            v.targets[0].id = key
-            v.targets[0].data_path = f'key_blocks["{k}"].value'
-            names.append(v.name)
-        d.expression = names[0] if len(names) == 1 else f"max({', '.join(names)})"
+        variables = [(f"k{j}", "KEY", key, f'key_blocks["{k}"].value') for j, k in enumerate(keys)]
+        names = [v[0] for v in variables]
+        expression = names[0] if len(names) == 1 else f"max({', '.join(names)})"
+        _add_driver(nt, f'nodes["{group.name}"].inputs["{g}"].default_value', variables, expression)
     path = f'nodes["{group.name}"].inputs["age"].default_value'
     nt.driver_remove(path)
     ctrl = ob.sdvae.controller
@@ -284,17 +275,8 @@ def install_wrinkle_material(context, ob, tree, ws) -> list:
         # (a plain custom property) the set keeps the current age.
         group.inputs["age"].default_value = ws.weights(np.zeros(0), (), ob.sdvae.age_years)["age"]
         return [skin]
-    fcd = nt.driver_add(path)
-    _plain(fcd)
-    d = fcd.driver
-    d.type = "SCRIPTED"
-    v = d.variables.new()
-    v.name = "age"
-    v.type = "SINGLE_PROP"
-    v.targets[0].id_type = "OBJECT"
-    v.targets[0].id = ctrl
-    v.targets[0].data_path = f'["{AGE_PROP}"]'
-    d.expression = f"(age - {ws.age_neutral!r}) / {ws.age_key - ws.age_neutral!r}"
+    expression = f"(age - {ws.age_neutral!r}) / {ws.age_key - ws.age_neutral!r}"
+    _add_driver(nt, path, [("age", "OBJECT", ctrl, f'["{AGE_PROP}"]')], expression)
     return [skin]
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import bpy
 
-AGE_MIN_TRAINED, AGE_MAX_TRAINED = 16.0, 68.0
+from ..sdvae_addon.model import AGE_MAX as AGE_MAX_TRAINED
+from ..sdvae_addon.model import AGE_MIN as AGE_MIN_TRAINED
 
 
 def _face(context):
@@ -16,6 +17,16 @@ class _SDVAEPanel:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "SDVAE"
+
+
+class _FaceSection(_SDVAEPanel):
+    """A sub-panel of Face, shown when the active object is an SDVAE face."""
+
+    bl_parent_id = "VIEW3D_PT_sdvae_face"
+
+    @classmethod
+    def poll(cls, context):
+        return _face(context) is not None
 
 
 class VIEW3D_PT_sdvae_face(_SDVAEPanel, bpy.types.Panel):
@@ -47,14 +58,9 @@ class VIEW3D_PT_sdvae_face(_SDVAEPanel, bpy.types.Panel):
         layout.operator("sdvae.test_pattern", icon="TEXTURE")
 
 
-class VIEW3D_PT_sdvae_identity(_SDVAEPanel, bpy.types.Panel):
+class VIEW3D_PT_sdvae_identity(_FaceSection, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_sdvae_identity"
     bl_label = "Identity"
-    bl_parent_id = "VIEW3D_PT_sdvae_face"
-
-    @classmethod
-    def poll(cls, context):
-        return _face(context) is not None
 
     def draw(self, context):
         from ..bridge import live
@@ -77,14 +83,9 @@ class VIEW3D_PT_sdvae_identity(_SDVAEPanel, bpy.types.Panel):
             layout.label(text=err[:120], icon="ERROR")
 
 
-class VIEW3D_PT_sdvae_age_expression(_SDVAEPanel, bpy.types.Panel):
+class VIEW3D_PT_sdvae_age_expression(_FaceSection, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_sdvae_age_expression"
     bl_label = "Age & Expression"
-    bl_parent_id = "VIEW3D_PT_sdvae_face"
-
-    @classmethod
-    def poll(cls, context):
-        return _face(context) is not None
 
     def draw(self, context):
         layout = self.layout
@@ -108,14 +109,9 @@ class VIEW3D_PT_sdvae_age_expression(_SDVAEPanel, bpy.types.Panel):
             layout.template_list("MESH_UL_shape_keys", "", keys, "key_blocks", ob, "active_shape_key_index", rows=4)
 
 
-class VIEW3D_PT_sdvae_animation(_SDVAEPanel, bpy.types.Panel):
+class VIEW3D_PT_sdvae_animation(_FaceSection, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_sdvae_animation"
     bl_label = "Animation"
-    bl_parent_id = "VIEW3D_PT_sdvae_face"
-
-    @classmethod
-    def poll(cls, context):
-        return _face(context) is not None
 
     def draw(self, context):
         layout = self.layout
@@ -128,15 +124,10 @@ class VIEW3D_PT_sdvae_animation(_SDVAEPanel, bpy.types.Panel):
         layout.operator("sdvae.import_expression", text="Import Performance...", icon="IMPORT")
 
 
-class VIEW3D_PT_sdvae_bake(_SDVAEPanel, bpy.types.Panel):
+class VIEW3D_PT_sdvae_bake(_FaceSection, bpy.types.Panel):
     bl_idname = "VIEW3D_PT_sdvae_bake"
     bl_label = "Bake"
-    bl_parent_id = "VIEW3D_PT_sdvae_face"
     bl_options = {"DEFAULT_CLOSED"}
-
-    @classmethod
-    def poll(cls, context):
-        return _face(context) is not None
 
     def draw(self, context):
         layout = self.layout

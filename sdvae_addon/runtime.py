@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CheckpointError, MissingDependencyError, ShapeError
-from .model import AGE_MAX, AGE_MIN
 
 log = logging.getLogger(__name__)
 
@@ -32,8 +31,10 @@ BACKENDS = ("auto", "onnxruntime", "torch")
 
 
 def normalise_age(age_years):
-    """Age in years -> [-1, 1] over the trained range [16, 68] (linear; extrapolates outside)."""
-    return (np.asarray(age_years, np.float32) - AGE_MIN) / (AGE_MAX - AGE_MIN) * 2.0 - 1.0
+    """Age in years -> [-1, 1] over the trained range [16, 68] (linear; extrapolates outside), float32."""
+    from .model import normalise_age as normalise
+
+    return normalise(np.asarray(age_years, np.float32))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from ..errors import ShapeError
-from . import AGE_MAX, AGE_MIN  # noqa: F401  (re-exported)
+from . import AGE_MAX, AGE_MIN, normalise_age  # noqa: F401  (re-exported)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,11 +65,6 @@ class ModelConfig:
         if "channels" in d:
             d["channels"] = tuple(int(c) for c in d["channels"])
         return cls(**d)
-
-
-def normalise_age(age_years):
-    """Age in years -> [-1, 1] over the trained range [16, 68] (linear; extrapolates outside)."""
-    return (age_years - AGE_MIN) / (AGE_MAX - AGE_MIN) * 2.0 - 1.0
 
 
 def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
