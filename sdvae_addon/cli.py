@@ -164,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--identities", type=int, metavar="N", help="number of identities (the paper: 605)")
     p.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
     p.add_argument("--size", type=int, default=256, help="map size in texels (default 256)")
-    p.add_argument("--misalign-px", type=float, default=1.5, help="UV misregistration to apply and correct, texels")
+    p.add_argument("--misalign-px", type=float, default=2.2, help="UV misregistration to apply and correct, texels")
     p.add_argument(
         "--align",
         action=argparse.BooleanOptionalAction,
@@ -174,6 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)), help="worker processes")
     p.add_argument("--stats", metavar="DIR", help="print statistics of the corpus in DIR instead of generating")
     p.add_argument("--max-maps", type=int, default=0, help="with --stats: use at most this many maps (0: all)")
+    p.add_argument(
+        "--sample-identities",
+        type=int,
+        default=10,
+        help="with --stats: regenerate this many of the corpus' identities to measure them as captured (before "
+        "alignment) and their misregistration (0: skip)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive (default: the search order)")
     p.set_defaults(func=_corpus("cmd_synth"))

@@ -80,17 +80,25 @@ def test_family_energy_rises_in_its_region_only(gen, ict_model, family):
     assert region.sum() > 15 and elsewhere.sum() > 20000
     energy_in, change_in, change_out = [], [], []
     rest = gen.render(ident, np.zeros(len(names), np.float32), high_pass=False)
+    rest_dyn = gen.dynamic_map(ident, np.zeros(len(names), np.float32), 45.0)
+    whole_out = []
     for c in (0.0, 0.25, 0.5, 0.75, 1.0):
-        m = gen.render(ident, expression_code({shape_name: c}, names), high_pass=False)
+        code = expression_code({shape_name: c}, names)
+        m = gen.render(ident, code, high_pass=False)
         energy_in.append(float((m[region] ** 2).mean()))
         change_in.append(float(((m - rest)[region] ** 2).mean()))
-        change_out.append(float(((m - rest)[elsewhere] ** 2).mean()))
+        # The wrinkle families: nothing changes outside the driven families' furrows ...
+        change_out.append(float(((gen.dynamic_map(ident, code, 45.0) - rest_dyn)[elsewhere] ** 2).mean()))
+        whole_out.append(float(((m - rest)[elsewhere] ** 2).mean()))
     # The family's own energy rises with its coefficient; the region's total energy can dip at a weak activation
     # (a shallow furrow partly cancels the skin texture under it) but ends higher.
     assert all(b > a for a, b in zip(change_in, change_in[1:], strict=False)), change_in
     assert energy_in[-1] > energy_in[0] and energy_in[-1] == max(energy_in), energy_in
     assert change_in[-1] > 0.1 * energy_in[0]  # the wrinkles are a visible part of the region's relief
-    assert max(change_out) < 1e-6 * change_in[-1], change_out  # and nothing changes elsewhere
+    assert max(change_out) < 1e-6 * change_in[-1], change_out
+    # ... while the whole map changes a little everywhere (anatomy shifting with the skin's motion, texture
+    # bunching where it is compressed), far less per texel than where the family's furrows lie.
+    assert max(whole_out) < 0.35 * change_in[-1], (whole_out, change_in)
 
     # Anatomy: the family sits where the landmarks say it should (UV: subject's right at low u, forehead up).
     L = gen.anatomy.landmarks_uv
@@ -137,22 +145,32 @@ def test_age_raises_static_wrinkle_energy_monotonically(gen, table):
 
 
 def test_statistics_match_real_facescape(gen, table):
-    from sdvae_addon.corpus.stats import FACESCAPE_REFERENCE, corpus_stats
+    """Captures of identities aged 22-35 (FaceScape's) against the ten real identities' figures."""
+    from sdvae_addon.corpus.preprocess import highpass
+    from sdvae_addon.corpus.stats import FACESCAPE_REFERENCE, corpus_stats, expression_stats, region_labels
 
-    idents = [gen.identity(0, i) for i in range(25)]
-    maps = [gen.render(ident, code) for ident in idents for code in table]
-    ids = np.repeat(np.arange(25), 20)
-    exps = np.tile(np.arange(20), 25)
-    stats = corpus_stats(maps, gen.anatomy.core_mask, ids, exps, EXPRESSION_NAMES)
-    for key, (lo, hi) in FACESCAPE_REFERENCE.items():
-        value = (
-            stats["strong_expression_std_gain"]
-            if key == "strong_expression_std_gain"
-            else stats["summary"][key]["median"]
-        )
-        assert lo <= value <= hi, (key, value, (lo, hi))
-    for name in ("brow_raiser", "brow_lower", "anger"):
-        assert 0.05 < stats["std_gain_over_neutral"][name] < 0.4, name
+    n = 10
+    rng = np.random.default_rng(7)
+    idents = [gen.identity(0, i, age=float(rng.uniform(22, 35))) for i in range(n)]
+    mask = gen.anatomy.core_mask
+    per_identity = [np.stack([gen.render(ident, code, capture=e) for e, code in enumerate(table)]) for ident in idents]
+    maps = [m for stack in per_identity for m in stack]
+    stats = corpus_stats(maps, mask, np.repeat(np.arange(n), 20), np.tile(np.arange(20), n), EXPRESSION_NAMES)
+    for key in ("std_mm", "p1_mm", "p99_mm", "beyond_0.1mm"):
+        lo, hi = FACESCAPE_REFERENCE[key]["range"]
+        assert lo <= stats["summary"][key]["median"] <= hi, (key, stats["summary"][key])
+    assert 15 <= stats["summary"]["spectrum_peak_cycles"]["median"] <= 26, stats["summary"]["spectrum_peak_cycles"]
+    regions = region_labels(gen.anatomy.landmarks_uv, gen.size, mask)
+    hp = [np.stack([highpass(m, mask) for m in stack]) for stack in per_identity]
+    ex = expression_stats(hp, mask, regions, EXPRESSION_NAMES)
+    # Most of a map changes with expression (real, aligned: 0.52-0.75); without misregistration a little less.
+    assert 0.5 <= ex["residual_fraction_aligned"]["median"] <= 0.75, ex["residual_fraction_aligned"]
+    # The residual is finer than the static detail (real: ~44 vs ~32 cycles per map).
+    assert ex["residual_centroid_cycles"]["median"] > ex["static_centroid_cycles"]["median"] + 6
+    ranking = [r for r in ex["ranking"] if r != "neutral"]
+    assert {"brow_raiser", "brow_lower"} <= set(ranking[:4]), ranking
+    assert "sadness" in ranking[-9:], ranking
+    assert abs(sum(ex["region_shares"].values()) - 1) < 1e-6
 
 
 def test_alignment_reduces_misregistration_5x(ict_model):

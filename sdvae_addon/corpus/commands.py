@@ -37,27 +37,9 @@ def cmd_synth(args) -> int:
 
 
 def _synth_stats(args) -> int:
-    import numpy as np
+    from ..corpus.stats import format_stats, measure_corpus
 
-    from ..corpus.anatomy import uv_anatomy
-    from ..corpus.stats import corpus_stats, format_stats
-    from ..corpus.store import Corpus
-    from ..facemodel.ict import load_ict
-
-    corpus = Corpus(args.stats)
-    anatomy = uv_anatomy(load_ict(args.ict_facekit), corpus.size)
-    idx = np.arange(len(corpus))
-    if args.max_maps and len(idx) > args.max_maps:  # whole identities, evenly spread
-        ids = np.unique(corpus.identity)
-        keep = ids[:: max(1, int(np.ceil(len(idx) / args.max_maps)))]
-        idx = idx[np.isin(corpus.identity, keep)]
-    stats = corpus_stats(
-        (corpus.map(int(i)) for i in idx),
-        anatomy.core_mask,
-        corpus.identity[idx],
-        corpus.expression[idx],
-        tuple(corpus.expression_names),
-    )
+    stats = measure_corpus(args.stats, args.ict_facekit, args.max_maps, args.sample_identities)
     print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
     return 0
 

@@ -44,25 +44,37 @@ def _drivers() -> dict[str, dict[str, float]]:
     d: dict[str, dict[str, float]] = {}
     for s in SIDES:
         o = "L" if s == "R" else "R"
-        d[f"forehead_{s}"] = {f"browInnerUp_{s}": 0.9, f"browOuterUp_{s}": 0.7}
+        d[f"forehead_{s}"] = {f"browInnerUp_{s}": 0.3, f"browOuterUp_{s}": 1.0}
         d[f"crows_feet_{s}"] = {
             f"eyeSquint_{s}": 0.7,
             f"cheekSquint_{s}": 0.6,
             f"mouthSmile_{s}": 0.45,
-            f"eyeBlink_{s}": 0.3,
-            f"browDown_{s}": 0.25,
+            f"eyeBlink_{s}": 0.15,
+            f"browDown_{s}": 0.35,
+            # jaw and mouth moves pull the cheeks and so the eye corners (FaceScape: eye corners hold 20 % of the
+            # expression residual, driven by jaw and mouth moves)
+            "jawLeft": 0.6,
+            "jawRight": 0.6,
+            "mouthLeft": 0.6,
+            "mouthRight": 0.6,
+            f"mouthStretch_{s}": 0.2,
         }
         d[f"under_eye_{s}"] = {
             f"cheekSquint_{s}": 0.7,
             f"eyeSquint_{s}": 0.5,
             f"mouthSmile_{s}": 0.3,
-            f"eyeBlink_{s}": 0.35,
+            f"eyeBlink_{s}": 0.2,
+            "jawLeft": 0.5,
+            "jawRight": 0.5,
+            "mouthLeft": 0.5,
+            "mouthRight": 0.5,
+            f"browDown_{s}": 0.2,
         }
         d[f"bunny_{s}"] = {f"noseSneer_{s}": 1.0, f"browDown_{s}": 0.35}
         d[f"nasolabial_{s}"] = {
-            f"mouthSmile_{s}": 0.9,
+            f"mouthSmile_{s}": 0.6,
             f"cheekSquint_{s}": 0.3,
-            f"mouthUpperUp_{s}": 0.5,
+            f"mouthUpperUp_{s}": 0.35,
             f"noseSneer_{s}": 0.3,
             "mouthRight" if s == "R" else "mouthLeft": 0.45,
             f"mouthStretch_{s}": 0.2,
@@ -70,7 +82,7 @@ def _drivers() -> dict[str, dict[str, float]]:
             f"cheekPuff_{s}": -0.6,
         }
         d[f"marionette_{s}"] = {
-            f"mouthFrown_{s}": 1.0,
+            f"mouthFrown_{s}": 0.45,
             f"mouthStretch_{s}": 0.3,
             f"mouthDimple_{s}": 0.7,
             "mouthRight" if s == "R" else "mouthLeft": 0.2,
@@ -78,16 +90,16 @@ def _drivers() -> dict[str, dict[str, float]]:
             f"mouthSmile_{o}": 0.0,
         }
     d["glabella"] = {
-        "browDown_L": 0.55,
-        "browDown_R": 0.55,
+        "browDown_L": 0.85,
+        "browDown_R": 0.85,
         "noseSneer_L": 0.15,
         "noseSneer_R": 0.15,
         "browInnerUp_L": 0.1,
         "browInnerUp_R": 0.1,
     }
     d["perioral"] = {
-        "mouthPucker": 1.0,
-        "mouthFunnel": 0.8,
+        "mouthPucker": 0.7,
+        "mouthFunnel": 0.55,
         "mouthPress_L": 0.15,
         "mouthPress_R": 0.15,
         "mouthRollUpper": 0.35,
@@ -121,28 +133,28 @@ FAMILIES: tuple[str, ...] = tuple(FAMILY_DRIVERS)
 
 # Depth (mm) at full activation for a 42-year-old of average skin, and the furrow width (Gaussian sigma, texels).
 BASE_DEPTH_MM = {
-    "forehead": 0.30,
-    "glabella": 0.45,
-    "crows_feet": 0.15,
-    "under_eye": 0.12,
-    "bunny": 0.22,
-    "nasolabial": 0.28,
-    "marionette": 0.15,
-    "perioral": 0.2,
-    "chin": 0.1,
+    "forehead": 0.5,
+    "glabella": 0.6,
+    "crows_feet": 0.45,
+    "under_eye": 0.26,
+    "bunny": 0.28,
+    "nasolabial": 0.24,
+    "marionette": 0.12,
+    "perioral": 0.1,
+    "chin": 0.07,
     "neck": 0.16,
 }
-WIDTH_PX = {
-    "forehead": (0.9, 1.5),
-    "glabella": (0.8, 1.2),
-    "crows_feet": (0.6, 0.95),
-    "under_eye": (0.6, 0.9),
-    "bunny": (0.6, 0.9),
-    "nasolabial": (1.8, 2.8),
-    "marionette": (1.1, 1.6),
-    "perioral": (0.55, 0.8),
-    "chin": (0.8, 1.1),
-    "neck": (1.0, 1.6),
+WIDTH_PX = {  # real wrinkles at 256² are 1-2 texels wide (FWHM); folds (nasolabial, marionette, neck) wider
+    "forehead": (0.6, 1.0),
+    "glabella": (0.6, 0.9),
+    "crows_feet": (0.45, 0.7),
+    "under_eye": (0.45, 0.7),
+    "bunny": (0.45, 0.7),
+    "nasolabial": (1.5, 2.3),
+    "marionette": (0.9, 1.3),
+    "perioral": (0.45, 0.65),
+    "chin": (0.7, 1.0),
+    "neck": (0.9, 1.4),
 }
 
 
@@ -176,6 +188,11 @@ def _line(rng, pts, family, depth_scale=1.0, power=0.6, wiggle=0.0):
         * depth_scale
         * (0.75 + 0.25 * np.cos(np.linspace(0, rng.uniform(2, 7), n) + rng.uniform(0, 6.3)))
     )
+    # Real wrinkles are broken and irregular: a smooth random gate along a long line switches stretches off.
+    if n < 8:
+        return Furrow(pts, depth.astype(np.float32), width)
+    gate = np.cos(np.linspace(0, rng.uniform(3, 9), n) + rng.uniform(0, 6.3)) + rng.normal(0, 0.35, n)
+    depth = depth * np.clip(1.6 * gate + 1.1, 0.0, 1.0)
     return Furrow(pts, depth.astype(np.float32), width)
 
 

@@ -20,16 +20,24 @@ from ..errors import ShapeError
 from ..facemodel.base import FaceModel
 from . import families as fam
 from .anatomy import UVAnatomy, uv_anatomy
+from .capture import MISALIGN_TAG, capture_rng, misregistration, periphery_weight, resample_shift, scanner_noise
+from .features import anatomy_layer
 from .preprocess import highpass
-from .wrinkles import Furrow, band_noise, bumps, draw_furrows, oriented_noise, pores, smooth_warp
+from .strain import cached_expression_flow
+from .wrinkles import Furrow, band_noise, bumps, draw_furrows, oriented_noise, pores
 
 AGE_MIN, AGE_MAX = 16.0, 68.0
 STATIC_GROUPS = 4
 GLOBAL_GAIN = 1.3  # dynamic wrinkles' share; with OUTPUT_SCALE calibrated against real FaceScape statistics
 OUTPUT_SCALE = 2.6  # (`synth --stats`, README: "Corpus statistics")
-TEXTURE_SCALE = 0.4  # pores, papules, fine relief: incompressible per-identity noise (small at 256²)
-STRUCTURE_SCALE = 4.0  # eyelid, lip and alar creases
-STATIC_SCALE = 0.6  # randomly placed fine lines (onset-age groups)
+TEXTURE_SCALE = 0.2  # pores, papules, fine relief: incompressible per-identity noise (small at 256²)
+STRUCTURE_SCALE = 1.0  # the face's anatomy (`features.py`)
+ANATOMY_SHIFT = 0.15  # share of the skin's motion by which anatomy outlines shift in UV between expressions
+ANATOMY_SHIFT_MAX_PX = 2.5
+TEXTURE_STRAIN = 0.6  # how much the skin's texture deepens per unit of areal compression
+TEXTURE_SHEAR = 3.0  # and per unit of shear (sideways jaw and mouth moves drag the cheeks)
+CAPTURE_NOISE_MM = 0.0065  # scanner noise of one capture at the face's centre, before OUTPUT_SCALE
+STATIC_SCALE = 0.35  # randomly placed fine lines (onset-age groups)
 PERSIST = (0.5, 0.9)  # share of each dynamic family kept at rest in old age
 
 
@@ -59,6 +67,8 @@ class Identity:
     pores: np.ndarray  # (H, W) pores and micro-relief at age 16
     moles: np.ndarray  # (H, W)
     guide: np.ndarray  # (H, W) float32 in [0, 1]: a texture-like guide image (pigment) for alignment
+    anatomy: np.ndarray  # (H, W) the face's own structures (eye rings, lid and lip borders, ...; `features.py`)
+    roughness: float  # how strongly a capture re-records fine texture and noise for this person
 
 
 class DetailGenerator:
@@ -79,6 +89,8 @@ class DetailGenerator:
         self._texture_amp = self._texture_amplitude_map()
         self._brow_hair = self._brows()
         self._langer = self._langer_angles()
+        self._periphery = periphery_weight(self.anatomy)
+        self.flow = cached_expression_flow(model, size, self.anatomy.face_mask)
 
     # --- identities -------------------------------------------------------------------------------------------
     def identity(self, seed: int, index: int, age: float | None = None) -> Identity:
@@ -98,7 +110,7 @@ class DetailGenerator:
             if k == "glabella":  # the brows bunch together: a bulge between them
                 c = 0.5 * (a.landmarks_uv[21] + a.landmarks_uv[22]) + [0, 0.012]
                 u, v = a.uv_grid()
-                layer = layer + depth * 0.5 * np.exp(-((u - c[0]) ** 2 / 0.03**2 + (v - c[1]) ** 2 / 0.015**2))
+                layer = layer + depth * 0.2 * np.exp(-((u - c[0]) ** 2 / 0.03**2 + (v - c[1]) ** 2 / 0.015**2))
             if k == "forehead":
                 layer = layer * self._side[family[-1]]
             layers.append(layer)
@@ -114,7 +126,7 @@ class DetailGenerator:
         pore += band_noise(rng, self.size, 1.8) * rng.uniform(0.016, 0.022) * t
         pore += self._brow_hair * band_noise(rng, self.size, 0.6) * rng.uniform(0.05, 0.09) * t
         pore = pore * self._texture_amp * rough
-        pore += self._structures(rng) * STRUCTURE_SCALE
+        anatomy = anatomy_layer(rng, a) * STRUCTURE_SCALE
         moles = self._moles(rng)
         guide = self._guide(rng, pore, moles)
         return Identity(
@@ -129,6 +141,8 @@ class DetailGenerator:
             pore.astype(np.float32),
             moles,
             guide,
+            anatomy,
+            rough * float(rng.lognormal(0.0, 0.15)),
         )
 
     def _static_lines(self, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -231,35 +245,6 @@ class DetailGenerator:
             out = np.maximum(out, np.exp(-d2 / (2 * 0.009**2)))
         return out
 
-    def _structures(self, rng) -> np.ndarray:
-        """Identity-specific anatomy a displacement scan keeps: upper-eyelid creases, the lips' vermilion border,
-        the alar (nostril) creases."""
-        L = self.anatomy.landmarks_uv
-        furrows = []
-        for outer, inner, top in ((36, 39, (37, 38)), (45, 42, (44, 43))):
-            lid = L[list(top)].mean(0) + [0, rng.uniform(0.008, 0.014)]
-            furrows.append(
-                Furrow(
-                    fam.bezier(L[inner] + [0, 0.004], lid, L[outer] + [0, 0.004], 12),
-                    0.16 * fam.taper(12, 0.5) * rng.uniform(0.6, 1.4),
-                    np.full(12, 0.9, np.float32),
-                )
-            )
-        lip = L[48:55]
-        furrows.append(
-            Furrow(lip + [0, 0.004], 0.12 * fam.taper(7, 0.3) * rng.uniform(0.5, 1.5), np.full(7, 0.9, np.float32))
-        )
-        for wing, lat in ((31, -1), (35, 1)):
-            c = L[wing]
-            furrows.append(
-                Furrow(
-                    fam.bezier(c + [0, 0.02], c + [lat * 0.012, 0.006], c + [lat * 0.004, -0.006], 8),
-                    0.18 * fam.taper(8, 0.4) * rng.uniform(0.6, 1.4),
-                    np.full(8, 1.1, np.float32),
-                )
-            )
-        return draw_furrows(self.size, furrows)
-
     def _moles(self, rng) -> np.ndarray:
         n = rng.poisson(0.8)
         inside = np.argwhere(self.anatomy.face_mask > 0.95)
@@ -270,11 +255,21 @@ class DetailGenerator:
         return bumps(self.size, centres, rng.uniform(0.9, 2.2, n), rng.uniform(0.08, 0.25, n))
 
     def _guide(self, rng, pore, moles) -> np.ndarray:
-        """A pigment-like texture (freckles, moles, pores, blotches) standing in for FaceScape's texture maps."""
+        """A pigment-like texture (freckles, moles, blotches, a faint trace of the pores) standing in for
+        FaceScape's texture maps. It is not a copy of the displacement: alignment on it is as hard as on a photo."""
         blotch = band_noise(rng, self.size, 6.0) * 0.08 + band_noise(rng, self.size, 2.0) * 0.05
+        blotch += band_noise(rng, self.size, 1.0) * 0.025  # pigment speckle, independent of the relief
         freckles = np.clip(band_noise(rng, self.size, 0.9) - 1.6, 0, None) * rng.uniform(0.05, 0.25)
-        g = 0.6 + blotch - freckles - 0.8 * np.clip(moles, 0, None) + 1.5 * pore
+        g = 0.6 + blotch - freckles - 0.8 * np.clip(moles, 0, None) + 0.3 * ndimage.gaussian_filter(pore, 1.0)
         return np.clip(g, 0.0, 1.0).astype(np.float32)
+
+    def capture_guide(self, ident: Identity, capture: int, guide: np.ndarray) -> np.ndarray:
+        """One capture's guide image: the pigment seen through that capture's lighting and sensor noise."""
+        rng = capture_rng(ident.seed, ident.index, capture, 0x6D1E)
+        import cv2
+
+        shade = 1.0 + 0.04 * cv2.resize(rng.standard_normal((6, 6)).astype(np.float32), guide.shape[::-1])
+        return np.clip(guide * shade + 0.025 * rng.standard_normal(guide.shape), 0, 1).astype(np.float32)
 
     # --- rendering --------------------------------------------------------------------------------------------
     def family_depths(self, ident: Identity, code: np.ndarray, age: float) -> np.ndarray:
@@ -287,16 +282,54 @@ class DetailGenerator:
         """(H, W) mm before scaling and high-pass: the wrinkle families at this code and age."""
         return np.tensordot(self.family_depths(ident, code, age), ident.layers, axes=1)
 
-    def static_map(self, ident: Identity, age: float) -> np.ndarray:
-        """(H, W) mm before scaling and high-pass: static lines (onset groups), pores, texture and moles."""
+    def static_map(self, ident: Identity, age: float, capture: int | None = None) -> np.ndarray:
+        """(H, W) mm before scaling and high-pass: static lines (onset groups), pores, texture and moles. A capture
+        records the fine texture through its own sub-texel resampling."""
         af = age_factor(age)
         ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * af)
-        return (
-            np.tensordot(ramps.astype(np.float32), ident.static, axes=1) + ident.pores * (1.0 + 0.3 * af) + ident.moles
-        )
+        lines = np.tensordot(ramps.astype(np.float32), ident.static, axes=1)
+        texture = ident.pores * (1.0 + 0.3 * af)
+        if capture is not None:
+            from .preprocess import warp
 
-    def render(self, ident: Identity, code, age: float | None = None, high_pass: bool = True) -> np.ndarray:
-        """(H, W) float32 mm: the identity's detail at an expression code (E,) and age (default: its own)."""
+            shift = resample_shift(capture_rng(ident.seed, ident.index, capture, 0x5A3F), self.size)
+            texture = warp(texture, shift)
+            lines = warp(lines, shift * 0.5)
+        return lines + texture + ident.moles
+
+    def anatomy_map(self, ident: Identity, flow: np.ndarray) -> np.ndarray:
+        """(H, W) mm before scaling: the identity's anatomy, shifted by an expression's skin motion `flow` (H, W, 2;
+        `self.flow.flow(code)`) and deepened where the skin is compressed."""
+        if not flow.any():
+            return ident.anatomy
+        from .preprocess import warp
+
+        flow = flow * ANATOMY_SHIFT
+        mag = np.linalg.norm(flow, axis=-1, keepdims=True)
+        flow = flow * np.minimum(1.0, ANATOMY_SHIFT_MAX_PX / np.maximum(mag, 1e-6))
+        compress = np.clip(-self.flow.strain(flow) * 4.0, -0.5, 1.5)
+        return warp(ident.anatomy, -flow) * (1.0 + 0.6 * compress)
+
+    def capture_noise(self, ident: Identity, capture: int, age: float) -> np.ndarray:
+        """(H, W) mm before scaling: what one capture records afresh (scanner noise), rougher with age."""
+        rng = capture_rng(ident.seed, ident.index, capture)
+        amp = CAPTURE_NOISE_MM * ident.roughness * (1.0 + 0.4 * age_factor(age))
+        return scanner_noise(rng, self.size, self._periphery) * amp * self._texture_amp
+
+    def render(
+        self,
+        ident: Identity,
+        code,
+        age: float | None = None,
+        high_pass: bool = True,
+        capture: int | None = None,
+    ) -> np.ndarray:
+        """(H, W) float32 mm: the identity's detail at an expression code (E,) and age (default: its own).
+
+        `capture` None gives the expected map (no capture effects: the ground truth a model should predict); an
+        integer renders one capture of it (the corpus uses the expression's index): its re-recorded fine texture
+        and scanner noise.
+        """
         code = np.asarray(code, np.float32)
         if code.shape != (len(self.names),):
             raise ShapeError(f"expression code must have {len(self.names)} entries, got shape {code.shape}")
@@ -305,7 +338,15 @@ class DetailGenerator:
         age = ident.age if age is None else float(age)
         if not np.isfinite(age) or not 0.0 <= age <= 120.0:
             raise ShapeError(f"age must be a number of years in [0, 120], got {age}")
-        m = self.dynamic_map(ident, code, age) + self.static_map(ident, age)
+        flow = self.flow.flow(code)
+        static = self.static_map(ident, age, capture)
+        if flow.any():  # compressed skin bunches its texture up, stretched skin smooths it
+            squeeze = -self.flow.strain(flow) * TEXTURE_STRAIN + self.flow.shear(flow) * TEXTURE_SHEAR
+            squeeze = np.clip(squeeze, -0.4, 0.8)
+            static = static * (1.0 + squeeze)
+        m = self.dynamic_map(ident, code, age) + static + self.anatomy_map(ident, flow)
+        if capture is not None:
+            m = m + self.capture_noise(ident, capture, age)
         m *= OUTPUT_SCALE
         if high_pass:
             m = highpass(m, self.anatomy.face_mask)
@@ -314,12 +355,12 @@ class DetailGenerator:
     def misalign(
         self, ident: Identity, key: int, amplitude_px: float, *images: np.ndarray
     ) -> tuple[list[np.ndarray], np.ndarray]:
-        """The images warped by one smooth field (a per-expression UV misregistration, `key` seeds it): image(x)
+        """The images warped by one capture's misregistration (`key` seeds it; `capture.misregistration`): image(x)
         becomes image(x + flow(x)). Returns the warped images and the flow (H, W, 2) in texels."""
         from .preprocess import warp
 
-        rng = np.random.default_rng(np.random.SeedSequence([ident.seed, ident.index, int(key), 0xA11C]))
-        flow = smooth_warp(rng, self.size, amplitude_px)
+        rng = capture_rng(ident.seed, ident.index, key, MISALIGN_TAG)
+        flow = misregistration(rng, self.anatomy, amplitude_px)
         return [warp(im, flow) for im in images], flow
 
     def region_masks(self) -> dict[str, np.ndarray]:

@@ -30,7 +30,7 @@ class SynthConfig:
     identities: int
     seed: int = 0
     size: int = 256
-    misalign_px: float = 1.5  # mean magnitude of each expression's UV misregistration; 0 = none
+    misalign_px: float = 2.2  # mean magnitude of each expression's UV misregistration; 0 = none
     align: bool = True  # run the DIS alignment (the paper's preprocessing) on the misregistered maps
     maps_per_shard: int = 500
     workers: int = 2
@@ -38,7 +38,7 @@ class SynthConfig:
 
     def meta(self) -> dict:
         return {
-            "generator": "sdvae synthetic v1",
+            "generator": "sdvae synthetic v3",
             "sdvae": version(),
             "seed": self.seed,
             "misalign_px": self.misalign_px,
@@ -82,21 +82,25 @@ def inverse_flow(flow: np.ndarray, iterations: int = 10) -> np.ndarray:
     return g
 
 
-def make_identity(index: int, seed: int, misalign_px: float, align: bool) -> dict:
+def make_identity(index: int, seed: int, misalign_px: float, align: bool, keep_captured: bool = False) -> dict:
     """One identity's 20 maps and metadata (runs in a worker; also usable directly after `_init_worker`)."""
     from .preprocess import align_to_reference, warp, warp_flow
 
     gen, table = _WORKER["gen"], _WORKER["table"]
     ident = gen.identity(seed, index)
-    maps = np.stack([gen.render(ident, code) for code in table])
+    # Each expression is its own capture (capture = expression index): re-recorded fine texture, scanner noise.
+    maps = np.stack([gen.render(ident, code, capture=e) for e, code in enumerate(table)])
+    captured = maps.copy() if keep_captured else None
     epe_before = epe_after = None
     if misalign_px > 0:
         warped, guides, flows = [], [], []
         for e in range(1, len(table)):
             (m, gd), flow = gen.misalign(ident, e, misalign_px, maps[e], ident.guide)
             warped.append(m)
-            guides.append(gd)
+            guides.append(gen.capture_guide(ident, e, gd))
             flows.append(flow)
+        if captured is not None:  # as captured: misregistered, before alignment
+            captured[1:] = np.stack(warped) * gen.anatomy.face_mask
         if align:
             result = align_to_reference(warped, guides, ident.guide, gen.anatomy.face_mask)
             # The remaining misregistration, measured on a few expressions (inverting a flow costs ~20 remaps).
@@ -123,6 +127,7 @@ def make_identity(index: int, seed: int, misalign_px: float, align: bool) -> dic
         "codes": table,
         "seeds": np.full(n, seed),
         "epe": (epe_before, epe_after),
+        **({"captured": captured.astype(np.float32)} if captured is not None else {}),
     }
 
 

@@ -93,15 +93,22 @@ def bumps(size: int, centers_uv: np.ndarray, radii_px: np.ndarray, heights_mm: n
 
 
 def smooth_warp(rng: np.random.Generator, size: int, amplitude_px: float, waves: int = 3) -> np.ndarray:
-    """(H, W, 2) a smooth displacement field (texels) of about `amplitude_px`: a small UV misregistration."""
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
-    flow = np.zeros((size, size, 2), np.float32)
+    """(H, W, 2) a smooth displacement field (texels) of about `amplitude_px`: a small UV misregistration.
+
+    The field's waves are at most 1.5 cycles per map, so it is evaluated on a 32² grid and interpolated."""
+    import cv2
+
+    n = min(size, 32)
+    yy, xx = (np.mgrid[0:n, 0:n].astype(np.float32) + 0.5) / n
+    flow = np.zeros((n, n, 2), np.float32)
     for k in range(2):
         for _ in range(waves):
             fx, fy = rng.uniform(0.3, 1.5, 2)
             ph = rng.uniform(0, 2 * np.pi)
             flow[..., k] += np.cos(2 * np.pi * (fx * xx + fy * yy) + ph).astype(np.float32)
         flow[..., k] += rng.uniform(-1, 1)  # and a global shift
+    if n != size:
+        flow = cv2.resize(flow, (size, size), interpolation=cv2.INTER_CUBIC)
     return flow * (amplitude_px / max(float(np.sqrt((flow**2).sum(-1)).mean()), 1e-6))
 
 
