@@ -145,7 +145,7 @@ class SDVAE_OT_add_control_rig(bpy.types.Operator):
 
 class SDVAE_OT_import_expression(bpy.types.Operator):
     bl_idname = "sdvae.import_expression"
-    bl_label = "Import Expression Animation"
+    bl_label = "Import Performance"
     bl_description = (
         "Keyframe a performance: a Live Link Face CSV (ARKit blendshapes) or a plain CSV/JSON of expression "
         "coefficients, on the control rig when there is one, else on the shape keys"

@@ -42,7 +42,7 @@ class VIEW3D_PT_sdvae_face(_SDVAEPanel, bpy.types.Panel):
             box = layout.box()
             box.label(text="Face model not found", icon="ERROR")
             row = box.row()
-            row.operator("sdvae.get_face_model", text="From Archive...", icon="FILE_ARCHIVE")
+            row.operator("sdvae.get_face_model", text="Install from Archive...", icon="FILE_ARCHIVE")
             row.operator("sdvae.get_face_model", text="Download", icon="URL").download = True
         layout.operator("sdvae.add_face", icon="USER")
         ob = _face(context)

@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -102,11 +100,14 @@ def slider_latency(bpy, ob, live, repeat: int) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="sdvae-bench-"))
+    sys.path.insert(0, str(ROOT))
+    from sdvae_addon.paths import scratch_blender_user, scratch_dir
+
+    scratch_blender_user("sdvae-bench-")  # removed at exit, also after an error
     sys.path.insert(0, str(ROOT / "tools"))
     import build_extension
 
-    zip_path = args.zip or build_extension.build(Path(tempfile.mkdtemp(prefix="sdvae-bench-dist-")), wheels=False)
+    zip_path = args.zip or build_extension.build(scratch_dir("sdvae-bench-dist-"), wheels=False)
     import bpy
 
     bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -8,9 +8,7 @@ Maps are shown as grey (−0.3 mm black, +0.3 mm white), the forehead up, croppe
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +67,9 @@ def age_sweep(gen, ident, table, names, ages, px=150) -> Image.Image:
 
 
 def render_on_face(map_mm: np.ndarray, zip_path: Path, out: Path, resolution=560, samples=32) -> None:
-    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="sdvae-pictures-"))
+    from sdvae_addon.paths import scratch_blender_user
+
+    scratch_blender_user("sdvae-pictures-")  # removed at exit
     import bpy
 
     sys.path.insert(0, str(ROOT / "scripts"))

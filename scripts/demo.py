@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -183,9 +181,11 @@ def contact_sheet(bpy, out: Path, frames: list[int], face) -> Path:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if "bpy" not in sys.modules:  # the bpy module: use a throw-away Blender user folder, never the user's own
-        os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="sdvae-demo-"))
     sys.path.insert(0, str(ROOT))
+    if "bpy" not in sys.modules:  # the bpy module: a throw-away Blender user folder (removed at exit), never the user's
+        from sdvae_addon.paths import scratch_blender_user
+
+        scratch_blender_user("sdvae-demo-")
     import json
     import tomllib
 

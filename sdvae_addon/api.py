@@ -16,7 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from .errors import ShapeError
+from .errors import CheckpointError, ShapeError
 
 
 @dataclasses.dataclass
@@ -89,17 +89,25 @@ class DetailModel:
             raise ShapeError(f"identity codes must have {self.latent} entries, got {z.shape[1]}")
         code = np.array(np.broadcast_to(self.expression(expression), (len(z), len(self.expression_names))))
         age = np.array(np.broadcast_to(np.asarray(age_years, np.float32), (len(z),)))
-        if not (np.isfinite(z).all() and np.isfinite(code).all() and np.isfinite(age).all()):
-            raise ShapeError("codes and ages must be finite numbers")
+        if not (np.isfinite(z).all() and np.isfinite(code).all()):
+            raise ShapeError("codes must be finite numbers")
+        from .model import check_age
+
+        for a in np.unique(age):
+            check_age(float(a))
         with torch.no_grad():
             out = self.net.decode(
                 torch.from_numpy(z), torch.from_numpy(code), torch.from_numpy(normalise_age(age.astype(np.float32)))
             )
         maps = out[:, 0].numpy()
+        if not np.isfinite(maps).all():
+            raise CheckpointError(f"{self.source} decoded NaN or infinity: the checkpoint is damaged; copy it again")
         return maps[0] if single else maps
 
     def sample(self, n: int = 1, seed: int = 0) -> np.ndarray:
         """(n, Z) identity codes drawn from the latent prior (a standard normal if the model has none)."""
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ShapeError(f"seed {seed!r} is not allowed: give a whole number >= 0")
         if self.prior is not None:
             return self.prior.sample(n, seed)
         return np.random.default_rng(seed).standard_normal((n, self.latent)).astype(np.float32)

@@ -16,6 +16,49 @@ from .errors import SdvaeError
 log = logging.getLogger("sdvae_addon")
 
 
+def _whole(minimum: int):
+    """An argparse type: a whole number >= minimum, refused at parsing (before anything is written)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if value < minimum:
+            what = "negative" if minimum == 0 else f"below {minimum}"
+            raise argparse.ArgumentTypeError(f"{value} is {what}: give a whole number >= {minimum}")
+        return value
+
+    return parse
+
+
+def _age(text: str) -> float:
+    """An argparse type: an age in years under the one rule (sdvae_addon.model.check_age)."""
+    from .model import check_age
+
+    try:
+        return check_age(float(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of years") from None
+    except SdvaeError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+MAP_FORMATS = ".exr (float mm) or .png (16-bit, FaceScape)"
+
+
+def _map_out(text: str) -> str:
+    """An argparse type: an output map file name, .exr or .png, that is not a folder."""
+    from pathlib import Path
+
+    p = Path(text)
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{p} is a folder: give a file name ending in {MAP_FORMATS}")
+    if p.suffix.lower() not in (".exr", ".png"):
+        raise argparse.ArgumentTypeError(f"{p}: maps are written as {MAP_FORMATS}; give a name ending in one of them")
+    return text
+
+
 def _pkg_version(name: str) -> str | None:
     try:
         return importlib.metadata.version(name)
@@ -161,8 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--stats DIR prints the statistics measured on real FaceScape maps, side by side.",
     )
     p.add_argument("--out", metavar="DIR", help="corpus folder to write (or resume)")
-    p.add_argument("--identities", type=int, metavar="N", help="number of identities (the paper: 605)")
-    p.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
+    p.add_argument("--identities", type=_whole(1), metavar="N", help="number of identities (the paper: 605)")
+    p.add_argument("--seed", type=_whole(0), default=0, help="corpus seed (default 0)")
     p.add_argument("--size", type=int, default=256, help="map size in texels (default 256)")
     p.add_argument("--misalign-px", type=float, default=1.5, help="UV misregistration to apply and correct, texels")
     p.add_argument(
@@ -185,13 +228,13 @@ def build_parser() -> argparse.ArgumentParser:
         "16-68, and coefficient mixes outside the 20 expressions): the ground truth the corpus' maps come from. "
         "Writes EXR (float mm) or 16-bit PNG.",
     )
-    p.add_argument("--identity", type=int, default=0, help="identity index (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
-    p.add_argument("--age", type=float, help="age in years (default: the identity's own)")
+    p.add_argument("--identity", type=_whole(0), default=0, help="identity index (default 0)")
+    p.add_argument("--seed", type=_whole(0), default=0, help="corpus seed (default 0)")
+    p.add_argument("--age", type=_age, help="age in years, 0-120 (default: the identity's own)")
     p.add_argument("--preset", help="one of the 20 FaceScape expressions, e.g. smile")
     p.add_argument("--expression", help="blendshape coefficients, e.g. jawOpen=0.5,mouthSmile_LR=0.8 (added)")
     p.add_argument("--size", type=int, default=256, help="map size in texels (default 256)")
-    p.add_argument("--out", required=True, help="output map (.exr or .png)")
+    p.add_argument("--out", required=True, type=_map_out, help="output map (.exr or .png)")
     p.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive")
     p.set_defaults(func=_corpus("cmd_synth_map"))
 
@@ -250,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="train with the discriminators (L_dis); --no-disentangle is the ablation",
     )
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bfloat16 autocast")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_whole(0), default=0)
     p.add_argument("--val-every", type=int, default=500, help="validation RMSE every N steps")
     p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -266,8 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--run", required=True, help="run folder or checkpoint")
     p.add_argument("--data", required=True, help="the corpus the run was trained on")
-    p.add_argument("--components", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--components", type=_whole(1), default=8)
+    p.add_argument("--covariance", choices=["full", "diag"], default="full", help="mixture covariances (default full)")
+    p.add_argument("--seed", type=_whole(0), default=0)
     p.set_defaults(func=_model("cmd_prior"))
 
     p = sub.add_parser(
@@ -290,10 +334,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", default="default", help="checkpoint: a name ('default'), file or run folder")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--codes", help="CODES.json written by `encode`")
-    g.add_argument("--seed", type=int, help="sample an identity from the prior")
-    p.add_argument("--age", type=float, default=30.0, help="age in years (default 30)")
+    g.add_argument("--seed", type=_whole(0), help="sample an identity from the prior")
+    p.add_argument("--age", type=_age, default=30.0, help="age in years, 0-120 (default 30)")
     p.add_argument("--expression", default="", help="blendshape coefficients, e.g. jawOpen=0.5,mouthSmile_LR=0.8")
-    p.add_argument("--out", required=True, help="MAP.exr or MAP.png")
+    p.add_argument("--out", required=True, type=_map_out, help="MAP.exr or MAP.png")
     p.set_defaults(func=_model("cmd_generate"))
 
     p = sub.add_parser(
@@ -307,6 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default="default", help="checkpoint name (default: default)")
     p.add_argument("--out", help="folder (default: the package's checkpoints folder)")
     p.add_argument("--half", action=argparse.BooleanOptionalAction, default=True, help="store float16 weights")
+    p.add_argument("--force", action="store_true", help="replace an existing checkpoint of that name")
     p.set_defaults(func=_model("cmd_export"))
 
     p = sub.add_parser(
@@ -331,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="measure and print figures (medians)",
         description="decode: median ms per 256² map at batch 1 through torch and onnxruntime, and GFLOP/s against a "
         "matmul peak. facemodel: first (cold-cache) and cached load of ICT-FaceKit, vertices() and "
-        "detail composition, numpy and torch. synth: corpus generation in maps/s (24 "
+        "detail composition, numpy and torch. synth: corpus generation in maps/s (60 "
         "identities, 2 workers, alignment included) and the time of its parts. frame: 48 "
         "frames of an animated face (Subsurf 1) with live details and with them off, their ratio, and the "
         "age / shape-key slider latency to the updated mesh (needs bpy). Medians over --repeat runs.",

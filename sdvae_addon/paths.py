@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -21,6 +23,20 @@ def user_cache_dir() -> Path:
     if sys.platform == "darwin":
         return Path.home() / "Library" / "Caches" / "sdvae"
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sdvae"
+
+
+def scratch_dir(prefix: str) -> Path:
+    """A new temporary folder that is removed when the process exits, also after an error."""
+    folder = Path(tempfile.mkdtemp(prefix=prefix))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    return folder
+
+
+def scratch_blender_user(prefix: str) -> None:
+    """Point BLENDER_USER_RESOURCES (read when bpy is imported) at a throw-away folder removed at exit, unless it
+    is set: scripts and tests never touch a real Blender installation, and leave no folder behind."""
+    if not os.environ.get("BLENDER_USER_RESOURCES"):
+        os.environ["BLENDER_USER_RESOURCES"] = str(scratch_dir(prefix))
 
 
 @contextlib.contextmanager

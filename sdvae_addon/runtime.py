@@ -64,7 +64,7 @@ class CheckpointInfo:
 
 def read_info(name_or_path) -> CheckpointInfo:
     """Configuration, metadata and latent prior of a checkpoint (a shipped name, a file or a run folder)."""
-    from .model.checkpoint import FORMAT, resolve
+    from .model.checkpoint import FORMAT, resolve, verify
 
     path = resolve(name_or_path)
     try:
@@ -82,6 +82,7 @@ def read_info(name_or_path) -> CheckpointInfo:
             f"{path} is not a readable checkpoint ({type(e).__name__}: {e}); it is truncated or corrupt: "
             "copy it again or retrain"
         ) from None
+    verify(path)  # damaged tensor bytes behind an intact header (content hash, NaN/inf)
     if metadata.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a safetensors file but not an SDVAE checkpoint (no '{FORMAT}' metadata)")
     try:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import pytest
@@ -13,8 +12,12 @@ ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared"
 ICT_ARCHIVE = SHARED / "assets" / "ict-facekit" / "FaceXModel.tar.xz"
 
-# Before anything imports bpy: a throw-away Blender user folder, so tests never touch a real installation.
-os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="sdvae-test-blender-"))
+# Before anything imports bpy: a throw-away Blender user folder (removed at exit), so tests never touch a real
+# installation and leave no ~175 MB folder behind.
+sys.path.insert(0, str(ROOT))
+from sdvae_addon.paths import scratch_blender_user  # noqa: E402
+
+scratch_blender_user("sdvae-test-blender-")
 if "SDVAE_ICT_FACEKIT" not in os.environ and ICT_ARCHIVE.exists():
     os.environ["SDVAE_ICT_FACEKIT"] = str(ICT_ARCHIVE)
 

@@ -27,7 +27,11 @@ if str(ROOT / "tools") not in sys.path:
 
 
 def extension_cli():
-    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="sdvae-build-"))
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from sdvae_addon.paths import scratch_blender_user
+
+    scratch_blender_user("sdvae-build-")  # removed at exit
     import importlib
 
     import bpy  # noqa: F401  (puts Blender's bundled add-ons, bl_pkg among them, on sys.path)

@@ -5,6 +5,7 @@ safetensors, the model configuration and training state as JSON metadata, so a m
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -20,6 +21,8 @@ FORMAT_VERSION = "1"
 CHECKPOINT_FILE = "checkpoint.safetensors"  # a run's latest state (resume from it)
 BEST_FILE = "best.safetensors"  # a run's best validation checkpoint (what a run folder means elsewhere)
 PACKAGE_CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
+CONTENT_HASH = "content_sha256"  # metadata key: SHA-256 of the tensors (names, dtypes, shapes, bytes), set on save
+_FLOAT_DTYPES = {"F16": "<f2", "F32": "<f4", "F64": "<f8", "BF16": None}  # safetensors dtype -> numpy (None: bf16)
 
 
 @dataclasses.dataclass
@@ -69,6 +72,7 @@ def save(
 ) -> Path:
     """Write a checkpoint atomically. `half` stores floating weights as float16 (shipping; not for resuming)."""
     import torch
+    from safetensors.torch import save as serialize
     from safetensors.torch import save_file
 
     tensors: dict[str, torch.Tensor] = {}
@@ -95,10 +99,78 @@ def save(
     }
     if opt_meta is not None:
         metadata["optimizer_param_groups"] = json.dumps(opt_meta)
+    # The tensor bytes do not depend on the metadata, so the hash of a first serialisation is the file's.
+    metadata[CONTENT_HASH] = content_sha256(serialize(tensors, metadata=metadata))
     path = Path(path)
     with atomic_path(path, suffix=".safetensors") as tmp:
         save_file(tensors, str(tmp), metadata=metadata)
     return path
+
+
+def _layout(data: bytes) -> tuple[dict, dict, int]:
+    """(tensor entries, metadata, offset of the data buffer) of safetensors bytes."""
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + n])
+    if not isinstance(header, dict):
+        raise ValueError("the header is not a JSON object")
+    meta = header.pop("__metadata__", None) or {}
+    return header, meta, 8 + n
+
+
+def content_sha256(data: bytes) -> str:
+    """SHA-256 over every tensor's name, dtype, shape and bytes (sorted by name) of safetensors `data`."""
+    header, _, start = _layout(data)
+    h = hashlib.sha256()
+    for name in sorted(header):
+        e = header[name]
+        a, b = e["data_offsets"]
+        h.update(json.dumps([name, e["dtype"], e["shape"]]).encode())
+        h.update(memoryview(data)[start + a : start + b])
+    return h.hexdigest()
+
+
+def verify(path: Path) -> None:
+    """Refuse a checkpoint whose tensors were damaged after saving: they disagree with the stored content hash
+    (checkpoints written since the hash was added), or hold NaN or infinity (every checkpoint)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+        header, meta, start = _layout(data)
+        want = meta.get(CONTENT_HASH)
+        got = content_sha256(data) if want is not None else None
+        bad = {}
+        for name in sorted(header):
+            e = header[name]
+            if e.get("dtype") not in _FLOAT_DTYPES:
+                continue
+            a, b = e["data_offsets"]
+            raw = np.frombuffer(data, np.uint8, b - a, start + a)
+            if e["dtype"] == "BF16":
+                n = int(((raw.view("<u2") & 0x7F80) == 0x7F80).sum())  # exponent all ones: inf or NaN
+            else:
+                n = int((~np.isfinite(raw.view(_FLOAT_DTYPES[e["dtype"]]))).sum())
+            if n:
+                bad[name] = (n, (b - a) * 8 // _bits(e))
+    except (OSError, KeyError, TypeError, ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(
+            f"{path}: its tensor table cannot be read ({type(e).__name__}: {e}); the file is truncated or corrupt: "
+            "copy it again or retrain"
+        ) from None
+    if got != want:
+        raise CheckpointError(
+            f"{path}: its tensors do not match the content hash stored when it was saved (sha256 {got[:12]}... "
+            f"instead of {want[:12]}...): the file was damaged after it was written; copy it again or re-export it"
+        )
+    if bad:
+        name, (n, total) = next(iter(bad.items()))
+        raise CheckpointError(
+            f"{path}: {len(bad)} tensor(s) hold NaN or infinite values ({name!r}: {n} of {total}): the file is "
+            "damaged; copy it again, re-export it or retrain"
+        )
+
+
+def _bits(entry: dict) -> int:
+    return {"F16": 16, "BF16": 16, "F32": 32, "F64": 64}[entry["dtype"]]
 
 
 def load(name_or_path: str | os.PathLike, device: str = "cpu", with_optimizer: bool = False) -> Loaded:
@@ -119,6 +191,7 @@ def load(name_or_path: str | os.PathLike, device: str = "cpu", with_optimizer: b
             f"{path} is not a readable checkpoint ({type(e).__name__}: {e}); it is truncated or "
             "corrupt: copy it again or retrain"
         ) from None
+    verify(path)
     if metadata.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a safetensors file but not an SDVAE checkpoint (no '{FORMAT}' metadata)")
     try:

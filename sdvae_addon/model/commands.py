@@ -25,6 +25,7 @@ def cmd_train(args) -> int:
         ckpt_every=args.ckpt_every,
         anneal_steps=args.anneal_steps,
     )
+    _check_corpus(args.data)  # before the progress bar: a missing corpus is one line, not a bar and a traceback
     import torch
     from tqdm import tqdm
 
@@ -60,13 +61,38 @@ def cmd_train(args) -> int:
     return 0
 
 
+def _check_corpus(data) -> None:
+    """Open the corpus once, so that a missing or unfinished one is reported in the CLI's terms."""
+    from ..corpus.store import MANIFEST, Corpus
+    from ..errors import InputFileError
+
+    if not (Path(data) / MANIFEST).is_file():
+        raise InputFileError(
+            f"no corpus in {data} (no {MANIFEST}): generate one with `python -m sdvae_addon synth --out {data} "
+            "--identities N` (rerun the same command to finish an interrupted one), or pass --data with a corpus folder"
+        )
+    try:
+        Corpus(data)
+    except InputFileError as e:  # the store advises in its API's terms; say the same in the CLI's
+        raise InputFileError(
+            str(e).replace("CorpusWriter.open", "`python -m sdvae_addon synth` (the command that wrote it)")
+        ) from None
+
+
 def cmd_encode(args) -> int:
+    import numpy as np
+
     from ..api import DetailModel
     from ..detail import mapio
+    from ..errors import CheckpointError
     from ..paths import atomic_write_text
+    from ..runtime import resize_map
 
     model = DetailModel.load(args.run)
-    z = model.encode(mapio.read_map(args.map, size=model.size))
+    # Larger maps are box-filtered down by a whole factor, as Blender's From Map does.
+    z = model.encode(resize_map(mapio.read_map(args.map), model.size))
+    if not np.isfinite(z).all():
+        raise CheckpointError(f"{model.source} encodes {args.map} to NaN or infinity: the checkpoint is damaged")
     atomic_write_text(
         args.out,
         json.dumps(
@@ -129,7 +155,7 @@ def cmd_prior(args) -> int:
         for k in range(0, len(rows), 64):
             x = torch.from_numpy(corpus.maps(rows[k : k + 64])).float()[:, None]
             codes.append(loaded.model.encode(x)[0].numpy())
-    prior = fit_gmm(np.concatenate(codes), components=args.components, seed=args.seed)
+    prior = fit_gmm(np.concatenate(codes), components=args.components, covariance=args.covariance, seed=args.seed)
     opt = None
     if loaded.optimizer_state is not None:
         opt = torch.optim.Adam(loaded.model.parameters())
@@ -142,15 +168,22 @@ def cmd_prior(args) -> int:
 
 
 def cmd_export(args) -> int:
+    from ..errors import CheckpointError
     from ..model import checkpoint
     from ..model.onnx_decode import export_onnx
 
-    loaded = checkpoint.load(args.run)
     out_dir = checkpoint.PACKAGE_CHECKPOINTS if args.out is None else Path(args.out)
+    target = out_dir / f"{args.name}.safetensors"
+    if target.exists() and not args.force:
+        shipped = " (the checkpoint the package ships)" if target.parent == checkpoint.PACKAGE_CHECKPOINTS else ""
+        raise CheckpointError(
+            f"{target} exists{shipped}: pass --force to replace it, or choose another --name or --out"
+        )
+    loaded = checkpoint.load(args.run)
     out_dir.mkdir(parents=True, exist_ok=True)
     meta = dict(loaded.meta, exported_from=str(loaded.path), train_budget=loaded.train_state)
     st = checkpoint.save(
-        out_dir / f"{args.name}.safetensors",
+        target,
         loaded.model,
         prior=loaded.prior,
         half=args.half,
@@ -166,7 +199,9 @@ def cmd_export(args) -> int:
         for part in ("decoder", "encoder")
     ]
     for p in (st, *onnx):
-        print(f"{p} ({p.stat().st_size / 1e6:.1f} MB)")
+        print(f"wrote {p} ({p.stat().st_size / 1e6:.1f} MB)")
+    load_as = args.name if out_dir == checkpoint.PACKAGE_CHECKPOINTS else str(st)
+    print(f"load it with --run {load_as}")
     return 0
 
 

@@ -263,7 +263,8 @@ def fit_gmm(
     if covariance == "full" and n / components <= z:
         log.warning(
             "fitting %d full %d-D covariances to %d codes (%.1f per component <= Z): reg_covar=%g keeps them "
-            "positive definite but dominates the unseen directions; consider covariance='diag' or fewer components",
+            "positive definite but dominates the unseen directions; consider covariance='diag' (CLI: prior "
+            "--covariance diag) or fewer components (--components)",
             components,
             z,
             n,
