@@ -193,6 +193,25 @@ def add_detail_modifiers(ob, img, level: int, strength: float = 1.0) -> None:
     sub.levels = sub.render_levels = level
     for k, v in SUBSURF_SETTINGS.items():
         setattr(sub, k, v)
+    _add_displace(ob, img)
+    set_strength(ob, strength)
+
+
+def restore_displace(ob, strength: float = 1.0):
+    """Re-add a deleted Displace modifier reading the face's detail image, right after its Subdivision Surface;
+    returns the new modifier, or None when the face has one (or has no detail image to read)."""
+    img = ob.sdvae.image
+    if ob.modifiers.get(DISPLACE_NAME) is not None or img is None:
+        return None
+    mod = _add_displace(ob, img)
+    sub = ob.modifiers.find(SUBSURF_NAME)
+    if sub >= 0:
+        ob.modifiers.move(len(ob.modifiers) - 1, sub + 1)
+    set_strength(ob, strength)
+    return mod
+
+
+def _add_displace(ob, img):
     tex = bpy.data.textures.new(f"{img.name} texture", "IMAGE")
     tex.image = img
     tex.extension = "CLIP"  # other UV tiles (head back, teeth, lashes) read 0
@@ -206,7 +225,7 @@ def add_detail_modifiers(ob, img, level: int, strength: float = 1.0) -> None:
     mod.direction = "NORMAL"
     mod.mid_level = 0.0
     mod.vertex_group = SKIN_GROUP
-    set_strength(ob, strength)
+    return mod
 
 
 def set_strength(ob, strength: float) -> None:

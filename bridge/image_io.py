@@ -70,7 +70,10 @@ def _out(path) -> Path:
     p = Path(bpy.path.abspath(str(path)))
     if p.is_dir():
         raise InputFileError(f"{p} is a folder: give a file name")
-    p.parent.mkdir(parents=True, exist_ok=True)
+    if not p.parent.is_dir():  # never create a folder tree from a mistyped path
+        raise InputFileError(
+            f"cannot write {p.name}: the folder {p.parent} does not exist; create it or choose another"
+        )
     return p
 
 
@@ -114,7 +117,8 @@ def load_map(path, size: int | None = None) -> np.ndarray:
     """(H, W) float32 mm from an EXR or a FaceScape 16-bit PNG (sidecar scale, else 0.914 mm)."""
     p = Path(bpy.path.abspath(str(path)))
     if not p.is_file():
-        raise InputFileError(f"map file not found: {p}")
+        where = "is a folder" if p.is_dir() else "does not exist"
+        raise InputFileError(f"displacement map {p} {where}; choose an .exr (mm) or 16-bit .png map file")
     suffix = p.suffix.lower()
     if suffix not in (".exr", ".png"):
         raise InputFileError(f"{p.name}: detail maps are read from .exr (mm) or 16-bit .png (FaceScape) files")

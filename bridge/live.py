@@ -28,6 +28,7 @@ import numpy as np
 from bpy.app.handlers import persistent
 
 from ..sdvae_addon.errors import SdvaeError
+from ..sdvae_addon.model import AGE_LIMITS_YEARS
 from . import face_object
 
 log = logging.getLogger(__name__)
@@ -168,7 +169,8 @@ def predicted_state(ob, frame: float):
     rt = runtime(ob.sdvae.checkpoint)
     try:
         age = _predict(ob, "sdvae.age_years", ob.sdvae.age_years, frame)
-        age = float(np.float32(min(max(age, 0.0), 110.0)))  # the property's range clamps animated values too
+        lo, hi = AGE_LIMITS_YEARS
+        age = float(np.float32(min(max(age, lo), hi)))  # the property's range clamps animated values too
         code = np.zeros(len(rt.expression_names), np.float32)
         keys = ob.data.shape_keys
         if keys is not None:
@@ -220,6 +222,7 @@ def refresh(ob, depsgraph=None, force: bool = False, frame: float | None = None)
     uid = ob.session_uid
     STATS["refreshes"] += 1
     if not force and _LAST.get(uid) == key:
+        _ERRORS.pop(uid, None)  # the state is readable again (e.g. a checkpoint name fixed back)
         return False
     before = rt.decodes
     m = rt.decode(z, code, age)
@@ -269,13 +272,18 @@ def refresh_scene(scene, depsgraph=None, force: bool = False, frame: float | Non
         try:
             n += refresh(ob, depsgraph, force, frame)
         except Exception as e:  # noqa: BLE001 - a handler must never raise into Blender; the panel shows it
-            _ERRORS[ob.session_uid] = str(e) if isinstance(e, SdvaeError) else f"{type(e).__name__}: {e}"
-            log.warning("SDVAE details of %s: %s", ob.name, e)
+            set_error(ob, e)
     return n
 
 
 def last_error(ob) -> str:
     return _ERRORS.get(ob.session_uid, "")
+
+
+def set_error(ob, e: BaseException) -> None:
+    """Keep an error for the face's panel (the project's errors by their message, others with their type)."""
+    _ERRORS[ob.session_uid] = str(e) if isinstance(e, SdvaeError) else f"{type(e).__name__}: {e}"
+    log.warning("SDVAE details of %s: %s", ob.name, e)
 
 
 # --- handlers ---------------------------------------------------------------------------------------------------

@@ -12,33 +12,76 @@ from bpy.props import (
     StringProperty,
 )
 
+from ..sdvae_addon.errors import SdvaeError
+from ..sdvae_addon.model import AGE_LIMITS_YEARS, check_age
+
 ADDON_PACKAGE = __package__.rpartition(".")[0]  # bl_ext.<repo>.sdvae: never hard-coded
+_ACCEPTED_AGE: dict = {}  # object session uid -> the last age the rule accepted (restored when one is refused)
 
 
+def _reporting(fn):
+    """An update callback whose errors go to the face's error text (the panel shows it): never into Blender's UI."""
+
+    def update(self, context):
+        from . import live
+
+        try:
+            fn(self, context)
+        except Exception as e:  # noqa: BLE001 - a callback must not raise into the UI; the panel shows the error
+            ob = self.id_data
+            if isinstance(ob, bpy.types.Object):
+                live.set_error(ob, e)
+            else:
+                raise
+
+    return update
+
+
+@_reporting
 def _update_subdivision(self, context):
     from .face_object import set_subdivision
 
     set_subdivision(self.id_data, self.subdivision_level)
 
 
+@_reporting
 def _update_strength(self, context):
     from .face_object import set_strength
 
     set_strength(self.id_data, self.detail_strength)
 
 
+@_reporting
 def _update_detail(self, context):
-    """Age, identity or checkpoint changed: re-decode now (one decode; unchanged states decode nothing)."""
+    """Identity or checkpoint changed: re-decode now (one decode; unchanged states decode nothing)."""
     from . import live
 
     ob = self.id_data
     if ob is not None and live.is_live(ob):
-        try:
-            live.refresh(ob)
-        except Exception as e:  # an update callback must not raise into the UI; the panel shows the error
-            live._ERRORS[ob.session_uid] = str(e)
+        live.refresh(ob)
 
 
+@_reporting
+def _update_age(self, context):
+    """The age changed: refused (the last accepted age is restored) unless the one age rule accepts it."""
+    from . import live
+
+    ob = self.id_data
+    uid = ob.session_uid
+    try:
+        check_age(self.age_years)
+    except SdvaeError as e:
+        # NaN (the property clamps the rest): refused; back to the age of the map shown, else the last accepted one
+        shown = live._LAST.get(uid)
+        self.age_years = shown[3] if shown is not None else _ACCEPTED_AGE.get(uid, 30.0)
+        live.set_error(ob, e)
+        return
+    _ACCEPTED_AGE[uid] = self.age_years
+    if live.is_live(ob):
+        live.refresh(ob)
+
+
+@_reporting
 def _update_live(self, context):
     from . import live
 
@@ -51,7 +94,7 @@ def _update_scene_live(self, context):
     from . import live
 
     if self.sdvae_live_details:
-        live.refresh_scene(self, force=True)
+        live.refresh_scene(self, force=True)  # reports per face itself
 
 
 class SDVAE_PG_float(bpy.types.PropertyGroup):
@@ -83,11 +126,11 @@ class SDVAE_PG_object(bpy.types.PropertyGroup):
         name="Age",
         description="Apparent age in years (16-68 is the trained range; outside it is extrapolation)",
         default=30.0,
-        min=0.0,
-        max=110.0,
+        min=AGE_LIMITS_YEARS[0],
+        max=AGE_LIMITS_YEARS[1],
         soft_min=10.0,
         soft_max=90.0,
-        update=_update_detail,
+        update=_update_age,
     )
     identity_code: CollectionProperty(
         type=SDVAE_PG_float, name="Identity code", description="The SDVAE identity latent code of this face"

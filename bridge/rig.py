@@ -11,6 +11,7 @@ import bpy
 import numpy as np
 
 from ..sdvae_addon.errors import ShapeError
+from ..sdvae_addon.model import AGE_LIMITS_YEARS
 from . import face_object, units
 
 AGE_PROP = "age"
@@ -139,7 +140,11 @@ def add_control_rig(context, ob) -> bpy.types.Object:
         ctrl.location = ob.matrix_world.translation + ob.matrix_world.to_3x3() @ _vec(0.14 / sl, 0.0, 0.0)
         ctrl[AGE_PROP] = float(ob.sdvae.age_years)
         ctrl.id_properties_ui(AGE_PROP).update(
-            min=0.0, max=110.0, soft_min=16.0, soft_max=68.0, description="Apparent age in years (drives the face)"
+            min=AGE_LIMITS_YEARS[0],
+            max=AGE_LIMITS_YEARS[1],
+            soft_min=16.0,
+            soft_max=68.0,
+            description="Apparent age in years (drives the face)",
         )
         blocks = ob.data.shape_keys.key_blocks
         for name in names:

@@ -10,6 +10,7 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 
 from ..sdvae_addon.errors import SdvaeError
+from ..sdvae_addon.model import AGE_LIMITS_YEARS
 from .generate import face_poll
 
 _NORMAL_ITEMS = (
@@ -133,6 +134,12 @@ class SDVAE_OT_bake_sequence(_BakeOptions, bpy.types.Operator):
         scene = context.scene
         ob = context.active_object
         folder = Path(bpy.path.abspath(self.directory))
+        if not folder.is_dir() and not folder.parent.is_dir():  # one new folder at most, never a mistyped tree
+            self.report({"ERROR"}, f"the folder {folder.parent} does not exist: create it or choose another")
+            return {"CANCELLED"}
+        made = not folder.exists()
+        if made:
+            folder.mkdir()
         frames = range(scene.frame_start, scene.frame_end + 1)
         wm = context.window_manager
         here = scene.frame_current
@@ -150,6 +157,8 @@ class SDVAE_OT_bake_sequence(_BakeOptions, bpy.types.Operator):
                 wm.progress_update(i + 1)
         except (SdvaeError, OSError) as e:
             self.report({"ERROR"}, f"{e} (wrote {len(written)} files)")
+            if made and not written:
+                folder.rmdir()
             return {"CANCELLED"}
         finally:
             scene.frame_set(here)
@@ -167,7 +176,13 @@ class SDVAE_OT_bake_wrinkle_maps(bpy.types.Operator):
     )
     bl_options = {"REGISTER", "UNDO"}
 
-    age_key: FloatProperty(name="Age Key", default=70.0, min=0.0, max=110.0, description="Age of the age delta")
+    age_key: FloatProperty(
+        name="Age Key",
+        default=70.0,
+        min=AGE_LIMITS_YEARS[0],
+        max=AGE_LIMITS_YEARS[1],
+        description="Age of the age delta",
+    )
     replace_modifier: BoolProperty(
         name="Material Only",
         default=True,

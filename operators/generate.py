@@ -71,6 +71,7 @@ class SDVAE_OT_generate(bpy.types.Operator):
         wm = context.window_manager
         wm.progress_begin(0, 3)
         old_code = live.identity_code(ob)
+        restored = None
         try:
             rt = live.runtime(props.checkpoint)
             wm.progress_update(1)
@@ -94,6 +95,8 @@ class SDVAE_OT_generate(bpy.types.Operator):
             if img is None:
                 self.report({"ERROR"}, f"{ob.name} has no detail image (its Displace modifier was removed?)")
                 return {"CANCELLED"}
+            # Nothing displaces without the modifier: put it back rather than report success on nothing.
+            restored = face_object.restore_displace(ob, self.strength)
             live.set_identity_code(ob, z)
             if self.source == "PRIOR":
                 props.seed = self.seed
@@ -103,10 +106,17 @@ class SDVAE_OT_generate(bpy.types.Operator):
         except SdvaeError as e:
             if len(old_code):
                 live.set_identity_code(ob, old_code)
+            if restored is not None:
+                bpy.data.textures.remove(restored.texture)
+                ob.modifiers.remove(restored)
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         finally:
             wm.progress_end()
+        if restored is not None:
+            self.report(
+                {"WARNING"}, f"{ob.name} had no Displace modifier (deleted?): restored it, so the map displaces"
+            )
         what = {"PRIOR": f"seed {self.seed}", "FILE": bpy.path.basename(self.filepath), "STORED": "stored code"}
         self.report({"INFO"}, f"Details for {ob.name} from {what[self.source]} ({rt.backend})")
         return {"FINISHED"}
@@ -186,9 +196,14 @@ class SDVAE_OT_import_expression(bpy.types.Operator):
         names = tuple(rig.expression_names(ob))
         try:
             perf = read_performance(bpy.path.abspath(self.filepath), names, fps=self.source_fps or None)
+            blocks = ob.data.shape_keys.key_blocks
+            lo = [blocks[n].slider_min for n in perf.names]
+            hi = [blocks[n].slider_max for n in perf.names]
+            perf, clamped = perf.clamped(lo, hi)  # the face model's range: the shape keys' slider range
             scene = context.scene
             fps = scene.render.fps / scene.render.fps_base
             frames, values = perf.keyframes(fps, self.start_frame)
+            first, last = perf.frame_range(fps, self.start_frame)
             target = self.target
             ctrl = ob.sdvae.controller
             if target == "AUTO":
@@ -205,15 +220,19 @@ class SDVAE_OT_import_expression(bpy.types.Operator):
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         if self.set_frame_range:
-            scene.frame_start = int(frames[0])
-            scene.frame_end = int(round(frames[-1]))
+            scene.frame_start, scene.frame_end = first, last
         ignored = (
             f"; ignored {', '.join(perf.ignored[:4])}{'...' if len(perf.ignored) > 4 else ''}" if perf.ignored else ""
         )
+        if clamped:
+            self.report(
+                {"WARNING"},
+                f"clamped {clamped} values of {perf.source} to the face's range (its shape keys' slider range)",
+            )
         self.report(
             {"INFO"},
             f"{len(frames)} samples x {len(perf.names)} expressions at {perf.fps:g} fps -> frames "
-            f"{frames[0]:.0f}-{frames[-1]:.0f}{ignored}",
+            f"{first}-{last}{ignored}",
         )
         return {"FINISHED"}
 

@@ -102,6 +102,11 @@ class VIEW3D_PT_sdvae_age_expression(_FaceSection, bpy.types.Panel):
             layout.label(text=f"Extrapolating: trained on {AGE_MIN_TRAINED:g}-{AGE_MAX_TRAINED:g} years", icon="ERROR")
         layout.prop(props, "live")
         layout.prop(context.scene, "sdvae_live_details", text="Live Details (scene)")
+        from ..bridge import live
+
+        err = live.last_error(ob)  # what the age, the switches or the last refresh refused
+        if err:
+            layout.label(text=err[:120], icon="ERROR")
         keys = ob.data.shape_keys
         if keys is not None:
             active = [kb for kb in keys.key_blocks[1:] if abs(kb.value) > 1e-4]

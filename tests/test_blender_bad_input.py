@@ -93,7 +93,7 @@ def test_from_map_on_a_folder_says_it_is_a_folder(clean_scene, addon, tmp_path):
         bpy.ops.sdvae.generate(source="FILE", filepath=str(tmp_path / "adir.exr"))
 
 
-def test_live_link_out_of_range_is_clamped_and_counted_and_frames_match_the_take(clean_scene, addon, tmp_path):
+def test_live_link_out_of_range_is_clamped_and_counted_and_frames_match_the_take(clean_scene, addon, tmp_path, capfd):
     from sdvae_addon.animation.performance import LIVE_LINK_HEADER
 
     ob = make_face()
@@ -108,14 +108,10 @@ def test_live_link_out_of_range_is_clamped_and_counted_and_frames_match_the_take
     take.write_text("\n".join(lines) + "\n")
     scene = bpy.context.scene
     scene.render.fps, scene.render.fps_base = 24, 1.0
-    reports = []
-    addon.operators.generate.SDVAE_OT_import_expression._test_reports = reports
-    try:
-        assert bpy.ops.sdvae.import_expression(filepath=str(take), start_frame=1, source_fps=60.0) == {"FINISHED"}
-    finally:
-        del addon.operators.generate.SDVAE_OT_import_expression._test_reports
+    capfd.readouterr()
+    assert bpy.ops.sdvae.import_expression(filepath=str(take), start_frame=1, source_fps=60.0) == {"FINISHED"}
+    text = capfd.readouterr().out
     assert (scene.frame_start, scene.frame_end) == (1, 96)
-    text = " | ".join(msg for _, msg in reports)
     assert "frames 1-96" in text and "clamped 2 values" in text, text
     fc = next(
         f for f in addon.bridge.rig.fcurves_of(ob.data.shape_keys) if f.data_path == 'key_blocks["jawOpen"].value'

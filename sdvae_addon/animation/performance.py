@@ -5,12 +5,14 @@ Blender layer turns it into shape-key keyframes with `Performance.keyframes(scen
 matched to the model's expression names by `arkit_to_model_name`, which accepts Apple ARKit's PascalCase names as
 Live Link Face writes them (EyeBlinkLeft), their camelCase form (eyeBlinkLeft) and the model's own spelling
 (eyeBlink_L). Columns that match nothing (TongueOut, head and eye rotations) are kept in `Performance.ignored`.
-Values are taken as they are (not clamped to [0, 1]); NaN and infinity are rejected.
+Values are read as they are (NaN and infinity are rejected); `Performance.clamped` limits them to a face model's
+range and counts what it changed.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import logging
@@ -87,6 +89,21 @@ class Performance:
         if not (math.isfinite(scene_fps) and scene_fps > 0):
             raise ValueError(f"scene_fps must be a positive number of frames per second, got {scene_fps!r}")
         return start_frame + self.times_s * float(scene_fps), self.values
+
+    def frame_range(self, scene_fps: float, start_frame: int = 1) -> tuple[int, int]:
+        """The scene frames the take covers: start_frame to the frame its last sample falls in (a 4 s take at
+        24 fps from frame 1 covers 1-96, even when its last sample lies between frames 96 and 97)."""
+        frames, _ = self.keyframes(scene_fps, start_frame)
+        return int(start_frame), int(math.floor(frames[-1] + 1e-6))
+
+    def clamped(self, lo, hi) -> tuple[Performance, int]:
+        """The performance with each expression's values clamped to [lo, hi] ((E,) per name, or scalars: the face
+        model's range), and how many values that changed."""
+        n = len(self.names)
+        lo = np.broadcast_to(np.asarray(lo, np.float32), (n,))
+        hi = np.broadcast_to(np.asarray(hi, np.float32), (n,))
+        values = np.clip(self.values, lo, hi)
+        return dataclasses.replace(self, values=values), int(np.count_nonzero(values != self.values))
 
 
 def arkit_to_model_name(arkit: str, names: Sequence[str]) -> list[str]:
