@@ -43,6 +43,22 @@ def log(msg, t0=[time.perf_counter()]):  # noqa: B006 - a start time shared by e
     print(f"[demo {time.perf_counter() - t0[0]:6.1f}s] {msg}", flush=True)
 
 
+def frame_progress(bpy, what: str, total: int, every: int = 12):
+    """A frame_change_post handler that logs every `every`-th frame of a long step (the bake), with the time left;
+    remove it with bpy.app.handlers.frame_change_post.remove(handler)."""
+    state = {"n": 0, "t0": time.perf_counter()}
+
+    def handler(scene, *_args):
+        state["n"] += 1
+        n = state["n"]
+        if n % every == 0 or n == total:
+            spent = time.perf_counter() - state["t0"]
+            log(f"{what}: frame {scene.frame_current} ({n}/{total}), about {spent / n * (total - n):.0f} s left")
+
+    bpy.app.handlers.frame_change_post.append(handler)
+    return handler
+
+
 def enable_extension(bpy, zip_path: Path):
     import addon_utils
 
@@ -153,10 +169,13 @@ def contact_sheet(bpy, out: Path, frames: list[int], face) -> Path:
 
     scene = bpy.context.scene
     tiles = []
-    for f in frames:
+    for i, f in enumerate(frames):
         scene.frame_set(f)
         scene.render.filepath = str(out / "frames" / f"frame_{f:04d}.png")
+        t = time.perf_counter()
         bpy.ops.render.render(write_still=True)
+        left = (len(frames) - i - 1) * (time.perf_counter() - t)
+        log(f"rendered frame {f} ({i + 1}/{len(frames)}) in {time.perf_counter() - t:.1f} s, about {left:.0f} s left")
         dg = bpy.context.evaluated_depsgraph_get()
         age = face.evaluated_get(dg).sdvae.age_years
         keys = face.data.shape_keys.key_blocks
@@ -225,7 +244,11 @@ def main(argv=None) -> int:
     log(f"saved {blend}")
     t = time.perf_counter()
     maps = args.out / "maps"
-    bpy.ops.sdvae.bake_sequence(directory=str(maps), prefix="detail_", png16=False, normal="NONE")
+    progress = frame_progress(bpy, "baking", args.frames)
+    try:
+        bpy.ops.sdvae.bake_sequence(directory=str(maps), prefix="detail_", png16=False, normal="NONE")
+    finally:
+        bpy.app.handlers.frame_change_post.remove(progress)
     log(f"baked {args.frames} EXR maps into {maps} in {time.perf_counter() - t:.1f} s")
     step = max(1, (args.frames - 1) // (args.sheet_frames - 1))
     frames = [min(args.frames, 1 + i * step) for i in range(args.sheet_frames)]

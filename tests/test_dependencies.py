@@ -273,8 +273,11 @@ def test_install_operator_in_blender(tmp_path, monkeypatch):
     reports a failure as an error (bpy.ops turns the report into RuntimeError) instead of raising from execute."""
     import bpy
 
-    if hasattr(bpy.types, "SDVAE_OT_install_torch"):
-        pytest.skip("the enabled extension already registers sdvae.install_torch")
+    # In the full run the enabled extension has registered its own sdvae.install_torch: step it aside for this
+    # test's copy (whose site_dir and pip command are patched) and put it back afterwards.
+    registered = getattr(bpy.types, "SDVAE_OT_install_torch", None)
+    if registered is not None:
+        bpy.utils.unregister_class(registered)
     deps = _load_dependencies(bpy, monkeypatch, "sdvae_test_dependencies_bpy")
     monkeypatch.setattr(deps, "site_dir", lambda create=True: str(tmp_path))
     system = bpy.context.preferences.system
@@ -297,3 +300,5 @@ def test_install_operator_in_blender(tmp_path, monkeypatch):
     finally:
         system.use_online_access = online
         bpy.utils.unregister_class(deps.SDVAE_OT_install_torch)
+        if registered is not None:
+            bpy.utils.register_class(registered)

@@ -13,11 +13,13 @@ import dataclasses
 import hashlib
 import json
 import logging
+import lzma
 import os
 import shutil
 import tarfile
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -163,7 +165,7 @@ def extract_archive(archive: Path, dest: Path, members_under: str | None = None)
         with tarfile.open(archive) as tf:
             members = [m for m in tf.getmembers() if members_under is None or f"/{members_under}/" in f"/{m.name}"]
             tf.extractall(dest, members=members, filter="data")
-    except (tarfile.TarError, zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+    except (tarfile.TarError, zipfile.BadZipFile, EOFError, OSError, ValueError, lzma.LZMAError, zlib.error) as e:
         if isinstance(e, FileNotFoundError):
             raise AssetError(f"{archive}: archive not found") from None
         raise AssetError(

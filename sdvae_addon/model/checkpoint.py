@@ -21,7 +21,7 @@ FORMAT_VERSION = "1"
 CHECKPOINT_FILE = "checkpoint.safetensors"  # a run's latest state (resume from it)
 BEST_FILE = "best.safetensors"  # a run's best validation checkpoint (what a run folder means elsewhere)
 PACKAGE_CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
-CONTENT_HASH = "content_sha256"  # metadata key: SHA-256 of the tensors (names, dtypes, shapes, bytes), set on save
+CONTENT_HASH = "content_sha256"  # metadata key: SHA-256 of the tensors and the other metadata, set on save
 _FLOAT_DTYPES = {"F16": "<f2", "F32": "<f4", "F64": "<f8", "BF16": None}  # safetensors dtype -> numpy (None: bf16)
 
 
@@ -99,7 +99,7 @@ def save(
     }
     if opt_meta is not None:
         metadata["optimizer_param_groups"] = json.dumps(opt_meta)
-    # The tensor bytes do not depend on the metadata, so the hash of a first serialisation is the file's.
+    # The tensor bytes do not depend on the metadata, so the hash of a first serialisation is the final file's.
     metadata[CONTENT_HASH] = content_sha256(serialize(tensors, metadata=metadata))
     path = Path(path)
     with atomic_path(path, suffix=".safetensors") as tmp:
@@ -118,9 +118,11 @@ def _layout(data: bytes) -> tuple[dict, dict, int]:
 
 
 def content_sha256(data: bytes) -> str:
-    """SHA-256 over every tensor's name, dtype, shape and bytes (sorted by name) of safetensors `data`."""
-    header, _, start = _layout(data)
+    """SHA-256 over the metadata (but the hash itself) and every tensor's name, dtype, shape and bytes (sorted by
+    name) of safetensors `data`: a flipped configuration value is caught like a flipped weight."""
+    header, meta, start = _layout(data)
     h = hashlib.sha256()
+    h.update(json.dumps({k: v for k, v in meta.items() if k != CONTENT_HASH}, sort_keys=True).encode())
     for name in sorted(header):
         e = header[name]
         a, b = e["data_offsets"]

@@ -90,9 +90,13 @@ def cmd_encode(args) -> int:
 
     model = DetailModel.load(args.run)
     # Larger maps are box-filtered down by a whole factor, as Blender's From Map does.
-    z = model.encode(resize_map(mapio.read_map(args.map), model.size))
+    m = resize_map(mapio.read_map(args.map), model.size)
+    z = model.encode(m)
     if not np.isfinite(z).all():
-        raise CheckpointError(f"{model.source} encodes {args.map} to NaN or infinity: the checkpoint is damaged")
+        raise CheckpointError(
+            f"{model.source} encodes {args.map} to NaN or infinity (the map's largest value is "
+            f"{float(np.abs(m).max()):.3g} mm): check the map, else the checkpoint is damaged"
+        )
     atomic_write_text(
         args.out,
         json.dumps(
