@@ -41,11 +41,12 @@ demo: $(ZIP) facemodel
 corpus: $(STAMP) facemodel
 	$(PY) -m sdvae_addon synth --out $(CORPUS) --identities 605 --seed 0
 
-# The default checkpoint's recipe: 45 minutes of training on this 2-core CPU, the prior, the shipped export.
+# The default checkpoint's recipe: 45 minutes of training on this 2-core CPU, the prior, the shipped export
+# (--force: this target replaces the tracked sdvae_addon/checkpoints/default.safetensors on purpose).
 default-checkpoint: $(STAMP)
 	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --minutes 45
 	$(PY) -m sdvae_addon prior --run $(RUN) --data $(CORPUS)
-	$(PY) -m sdvae_addon export --run $(RUN) --name default
+	$(PY) -m sdvae_addon export --run $(RUN) --name default --force
 
 lint: $(STAMP)
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .

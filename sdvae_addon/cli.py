@@ -345,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a run as a shippable checkpoint (+ ONNX decoder) under a name",
         description="Write RUN's weights (float16 unless --no-half), prior and configuration as NAME.safetensors, "
         "and its decoder as NAME.decoder.onnx (decoding without torch), into the package's checkpoints folder "
-        "(loadable by NAME) or --out.",
+        "(loadable by NAME) or --out. An existing NAME.safetensors is kept unless --force.",
     )
     p.add_argument("--run", required=True, help="run folder or checkpoint")
     p.add_argument("--name", default="default", help="checkpoint name (default: default)")

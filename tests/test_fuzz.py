@@ -480,18 +480,17 @@ def test_fuzz_performances(tmp_path, ict_model):
 def test_fuzz_ict_archive(tmp_path, monkeypatch):
     """Every corrupted archive fails (every file is checked against pinned SHA-256 sums) and leaves the cache as it
     was. Corruptions stay in the first 512 kB so that each case decompresses little (the harness stays fast)."""
-    from conftest import ICT_ARCHIVE
-
     from sdvae_addon.facemodel.fetch import fetch_ict_facekit
 
-    if not ICT_ARCHIVE.exists():
-        pytest.skip("ICT-FaceKit archive not available")
+    archive = Path(os.environ.get("SDVAE_ICT_FACEKIT", ""))
+    if not archive.name.endswith(".tar.xz") or not archive.is_file():
+        pytest.skip("ICT-FaceKit archive not available (SDVAE_ICT_FACEKIT)")
     t = time.perf_counter()
     cache = tmp_path / "cache"
     cache.mkdir()
     monkeypatch.setenv("SDVAE_CACHE_DIR", str(cache))
     rng = np.random.default_rng([SEED, 5])
-    with open(ICT_ARCHIVE, "rb") as f:
+    with open(archive, "rb") as f:
         head = f.read(512 * 1024)
     ledger = Ledger("ict-archive")
     folder = tmp_path / "in"
@@ -500,7 +499,7 @@ def test_fuzz_ict_archive(tmp_path, monkeypatch):
     for _ in range(8):  # a damaged head (so also truncated): read to the first error
         kind, bad, _ = mutate(head, rng)
         cases.append((f"{kind} + truncate", "FaceXModel.tar.xz", bad))
-    whole = ICT_ARCHIVE.read_bytes()
+    whole = archive.read_bytes()
     for _ in range(2):  # whole archives with a few bits flipped early on
         bad = bytearray(whole)
         for p in rng.integers(4096, len(head), size=3):
