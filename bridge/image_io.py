@@ -70,10 +70,10 @@ def _out(path) -> Path:
     p = Path(bpy.path.abspath(str(path)))
     if p.is_dir():
         raise InputFileError(f"{p} is a folder: give a file name")
-    if not p.parent.is_dir():  # never create a folder tree from a mistyped path
-        raise InputFileError(
-            f"cannot write {p.name}: the folder {p.parent} does not exist; create it or choose another"
-        )
+    if not p.parent.is_dir():  # one new folder at most (as Bake Frame Range), never a tree from a mistyped path
+        if not p.parent.parent.is_dir():
+            raise InputFileError(f"cannot write {p.name}: the folder {p.parent.parent} does not exist; create it first")
+        p.parent.mkdir()
     return p
 
 
