@@ -131,7 +131,8 @@ def load_map(path, size: int | None = None) -> np.ndarray:
         img.pixels.foreach_get(px)
         px = px.reshape(h, w, img.channels)
         if suffix == ".exr":
-            out = px[..., :3].mean(-1) if img.channels >= 3 else px[..., 0]
+            # R = G = B: their mean in float64 is each value exactly (a float32 mean is off by an ulp)
+            out = px[..., :3].astype(np.float64).mean(-1) if img.channels >= 3 else px[..., 0]
         else:
             if img.depth not in (16, 48, 64) and not img.is_float:
                 raise InputFileError(

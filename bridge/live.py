@@ -1,7 +1,13 @@
 """Live details: every SDVAE face's map follows its identity code, age and shape keys, in the viewport, on
 `frame_set`, on playback and in (animation) renders.
 
-One decode per distinct state: a face's state is (checkpoint, identity code, age, expression code); `refresh()`
+A face whose identity was encoded from a map keeps that map (`edit_source`) and, with its edit mode Residual (the
+default there), shows source + G(z, target) - G(z, source): the map's own detail plus the model's change, the
+source itself at its source state. Sampled identities, and Direct, decode G(z, target). `face_map` is the one
+place that decides, for refreshes, handlers, renders and bakes alike.
+
+One decode per distinct state: a face's state is (checkpoint, identity code, age, expression code, edit source);
+`refresh()`
 compares it with the state last written and decodes only when it changed, and the runtime caches decoded maps, so
 an unchanged frame never decodes again. Handlers:
 
@@ -22,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import NamedTuple
 
 import bpy
 import numpy as np
@@ -35,6 +42,7 @@ log = logging.getLogger(__name__)
 _RUNTIMES: dict = {}  # checkpoint name or path -> DetailRuntime
 _LAST: dict = {}  # object session uid -> state key last written
 _ERRORS: dict = {}  # object session uid -> last error message (shown in the panel)
+_SOURCES: dict = {}  # object session uid -> (image key, source map (H, W) mm), read once per image
 STATS = {"decodes": 0, "refreshes": 0, "writes": 0, "last_ms": 0.0}
 
 
@@ -54,6 +62,7 @@ def clear() -> None:
     _RUNTIMES.clear()
     _LAST.clear()
     _ERRORS.clear()
+    _SOURCES.clear()
 
 
 def identity_code(ob) -> np.ndarray:
@@ -75,6 +84,115 @@ def set_identity_code(ob, z) -> None:
 
 def has_identity(ob) -> bool:
     return len(ob.sdvae.identity_code) > 0
+
+
+def _floats(coll) -> np.ndarray:
+    out = np.empty(len(coll), np.float32)
+    coll.foreach_get("value", out)
+    return out
+
+
+def _set_floats(coll, values) -> None:
+    values = np.asarray(values, np.float32).ravel()
+    coll.clear()
+    for _ in range(len(values)):
+        coll.add()
+    coll.foreach_set("value", values)
+
+
+# --- edits of an identity encoded from a map ------------------------------------------------------------------
+
+
+class EditSource(NamedTuple):
+    map_mm: np.ndarray  # (H, W) float32 mm, read-only
+    code: np.ndarray  # (E,) the expression the map shows
+    age_years: float
+
+
+def has_edit_source(ob) -> bool:
+    return ob.sdvae.source_map is not None
+
+
+def edit_mode(ob) -> str:
+    """ "residual" or "direct" (the runtime's names): Residual only where the face has a source map."""
+    return "residual" if has_edit_source(ob) and ob.sdvae.edit_mode == "RESIDUAL" else "direct"
+
+
+def edit_source(ob) -> EditSource | None:
+    """The map the face's identity was encoded from and the state it shows; None for sampled identities."""
+    img = ob.sdvae.source_map
+    if img is None:
+        return None
+    key = (img.as_pointer(), img.name, tuple(img.size))
+    hit = _SOURCES.get(ob.session_uid)
+    if hit is None or hit[0] != key:
+        m = face_object.read_map(img)
+        m.setflags(write=False)
+        hit = (key, m)
+        _SOURCES[ob.session_uid] = hit
+    return EditSource(hit[1], _floats(ob.sdvae.source_code), float(np.float32(ob.sdvae.source_age_years)))
+
+
+def set_edit_source(ob, map_mm, code, age_years: float) -> None:
+    """Keep `map_mm` (mm) on the face as the source of its identity (a packed float image, saved with the file)
+    with the expression code and age it shows; edits become Residual (the default where there is a source)."""
+    props = ob.sdvae
+    img = face_object.new_detail_image(f"{ob.name} source", int(np.shape(map_mm)[0]))
+    face_object.write_map(img, map_mm, pack=True)
+    _SOURCES.pop(ob.session_uid, None)
+    _set_floats(props.source_code, code)
+    props.source_age_years = float(age_years)
+    props.edit_mode = "RESIDUAL"
+    props.source_map = img
+    _LAST.pop(ob.session_uid, None)
+
+
+def clear_edit_source(ob) -> None:
+    """The face's identity no longer comes from a map (a sampled one replaced it): decode directly."""
+    props = ob.sdvae
+    img = props.source_map
+    props.source_map = None
+    props.source_code.clear()
+    _SOURCES.pop(ob.session_uid, None)
+    _LAST.pop(ob.session_uid, None)
+    if img is not None and img.users == 0:
+        bpy.data.images.remove(img)
+
+
+def edit_snapshot(ob) -> tuple:
+    p = ob.sdvae
+    return (p.source_map, _floats(p.source_code), float(p.source_age_years), p.edit_mode)
+
+
+def restore_edit(ob, snapshot: tuple) -> None:
+    """Put back what `edit_snapshot` saw (an operator that fails leaves the face as it was)."""
+    img, code, age, mode = snapshot
+    p = ob.sdvae
+    made = p.source_map
+    p.source_map = img
+    _set_floats(p.source_code, code)
+    p.source_age_years = age
+    p.edit_mode = mode
+    _SOURCES.pop(ob.session_uid, None)
+    _LAST.pop(ob.session_uid, None)
+    if made is not None and made != img and made.users == 0:
+        bpy.data.images.remove(made)
+
+
+def _edit_key(ob) -> tuple:
+    img = ob.sdvae.source_map
+    if edit_mode(ob) == "direct":
+        return ("direct",)
+    return ("residual", img.as_pointer(), img.name, _floats(ob.sdvae.source_code).tobytes(), ob.sdvae.source_age_years)
+
+
+def face_map(ob, rt, z, code, age_years: float) -> np.ndarray:
+    """The face's map (mm) at an expression code and age: the residual edit of its source map (Residual, with a
+    source), else the decoding G(z, code, age)."""
+    src = edit_source(ob) if edit_mode(ob) == "residual" else None
+    if src is None:
+        return rt.decode(z, code, age_years)
+    return rt.edit(src.map_mm, z, src.code, src.age_years, code, age_years, mode="residual")
 
 
 def expression_code(ob, names, depsgraph=None) -> np.ndarray:
@@ -185,9 +303,9 @@ def predicted_state(ob, frame: float):
 
 
 def compute_map(ob, depsgraph=None) -> np.ndarray:
-    """The exact decoded map (mm) of a face in its current (or evaluated) state."""
+    """The exact map (mm) of a face in its current (or evaluated) state (its edit mode honoured)."""
     rt, z, code, age = state(ob, depsgraph)
-    return rt.decode(z, code, age)
+    return face_map(ob, rt, z, code, age)
 
 
 def is_live(ob) -> bool:
@@ -216,13 +334,13 @@ def refresh(ob, depsgraph=None, force: bool = False, frame: float | None = None)
         rt, z, code, age = predicted
     else:
         rt, z, code, age = state(ob, depsgraph)
-    key = (ob.sdvae.checkpoint, z.tobytes(), code.tobytes(), age)
+    key = (ob.sdvae.checkpoint, z.tobytes(), code.tobytes(), age, _edit_key(ob))
     uid = ob.session_uid
     STATS["refreshes"] += 1
     if not force and _LAST.get(uid) == key:
         return False
     before = rt.decodes
-    m = rt.decode(z, code, age)
+    m = face_map(ob, rt, z, code, age)
     STATS["decodes"] += rt.decodes - before
     face_object.write_map(own_image(ob), m, pack=False)
     _LAST[uid] = key
@@ -331,6 +449,7 @@ def on_load_post(*_args):
     subscribe_msgbus()  # file loads clear message-bus subscriptions
     _LAST.clear()
     _ERRORS.clear()
+    _SOURCES.clear()
     scene = bpy.context.scene
     if scene is not None:
         refresh_scene(scene, bpy.context.evaluated_depsgraph_get(), force=True)

@@ -6,6 +6,7 @@ import bpy
 from bpy.props import (
     BoolProperty,
     CollectionProperty,
+    EnumProperty,
     FloatProperty,
     IntProperty,
     PointerProperty,
@@ -110,6 +111,39 @@ class SDVAE_PG_object(bpy.types.PropertyGroup):
         soft_min=0.0,
         soft_max=3.0,
         update=_update_strength,
+    )
+    # Edits of an identity encoded from a map (bridge.live.edit_source): the map, and the state it shows.
+    edit_mode: EnumProperty(
+        name="Edit",
+        description="How an identity encoded from a map follows age and expression (sampled identities: Direct)",
+        items=(
+            (
+                "RESIDUAL",
+                "Residual",
+                "Keep the source map's own detail and add the model's change: "
+                "source + G(target) - G(source); at the source state the map is the source itself",
+            ),
+            ("DIRECT", "Direct", "Decode the identity code alone: G(target)"),
+        ),
+        default="RESIDUAL",
+        update=_update_detail,
+    )
+    source_map: PointerProperty(
+        type=bpy.types.Image,
+        name="Source map",
+        description="The map (mm, packed) the identity code was encoded from; residual edits keep its detail",
+        update=_update_detail,
+    )
+    source_code: CollectionProperty(
+        type=SDVAE_PG_float, name="Source expression", description="The expression code the source map shows"
+    )
+    source_age_years: FloatProperty(
+        name="Source Age",
+        description="Age in years of the person in the source map",
+        default=30.0,
+        min=0.0,
+        max=110.0,
+        update=_update_detail,
     )
 
 

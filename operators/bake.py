@@ -190,7 +190,7 @@ class SDVAE_OT_bake_wrinkle_maps(bpy.types.Operator):
         try:
             rt, z, _, age = live.state(ob)
             names = rt.expression_names
-            ws = wrinkle_set.build(lambda c, a: rt.decode(z, c, a), names, age, self.age_key)
+            ws = wrinkle_set.build(lambda c, a: live.face_map(ob, rt, z, c, a), names, age, self.age_key)
             tree = rig.build_wrinkle_group(f"SDVAE Wrinkles {ob.name}", ws)
             rig.install_wrinkle_material(context, ob, tree, ws)
         except SdvaeError as e:
@@ -231,11 +231,13 @@ def animation_states(context, ob, frames=None):
 
 
 def measure_blend_error(context, ob, ws, rt, z, frames=None) -> dict:
+    from ..bridge import live
     from ..sdvae_addon.detail import wrinkle_set
 
     codes, ages = animation_states(context, ob, frames)
     mask = np.abs(ws.neutral) > 0
-    return wrinkle_set.blend_error(ws, lambda c, a: rt.decode(z, c, a), codes, ages, rt.expression_names, mask)
+    exact = lambda c, a: live.face_map(ob, rt, z, c, a)  # noqa: E731 - the face's edit mode honoured
+    return wrinkle_set.blend_error(ws, exact, codes, ages, rt.expression_names, mask)
 
 
 classes = (SDVAE_OT_bake_map, SDVAE_OT_bake_sequence, SDVAE_OT_bake_wrinkle_maps)

@@ -44,6 +44,18 @@ class SDVAE_OT_generate(bpy.types.Operator):
     seed: IntProperty(name="Seed", default=0, min=0, description="Seed of the random identity")
     filepath: StringProperty(name="Map File", subtype="FILE_PATH", description="EXR (mm) or 16-bit PNG map")
     strength: FloatProperty(name="Strength", default=1.0, soft_min=0.0, soft_max=3.0, description="Detail multiplier")
+    map_age: FloatProperty(
+        name="Map Age",
+        default=0.0,
+        min=0.0,
+        max=110.0,
+        description="Age in years of the person in the map file (0: the face's age); residual edits start there",
+    )
+    map_expression: StringProperty(
+        name="Map Expression",
+        default="",
+        description="Expression the map file shows, as name=value,... (empty: neutral); residual edits start there",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -64,6 +76,7 @@ class SDVAE_OT_generate(bpy.types.Operator):
 
     def execute(self, context):
         from ..bridge import face_object, image_io, live
+        from ..sdvae_addon.corpus.expressions import parse_expression_arg
         from ..sdvae_addon.runtime import resize_map
 
         ob = context.active_object
@@ -71,6 +84,7 @@ class SDVAE_OT_generate(bpy.types.Operator):
         wm = context.window_manager
         wm.progress_begin(0, 3)
         old_code = live.identity_code(ob)
+        old_edit = live.edit_snapshot(ob)
         try:
             rt = live.runtime(props.checkpoint)
             wm.progress_update(1)
@@ -80,7 +94,9 @@ class SDVAE_OT_generate(bpy.types.Operator):
                 if not self.filepath:
                     self.report({"ERROR"}, "Choose a map file to encode (EXR in mm or 16-bit PNG)")
                     return {"CANCELLED"}
-                z = rt.encode(resize_map(image_io.load_map(self.filepath), rt.size))
+                source_map = resize_map(image_io.load_map(self.filepath), rt.size)
+                source_code = parse_expression_arg(self.map_expression, rt.expression_names)
+                z = rt.encode(source_map)
             else:
                 if not len(props.identity_code):
                     self.report({"ERROR"}, "This face has no stored identity code: generate from Random or a map")
@@ -95,6 +111,10 @@ class SDVAE_OT_generate(bpy.types.Operator):
                 self.report({"ERROR"}, f"{ob.name} has no detail image (its Displace modifier was removed?)")
                 return {"CANCELLED"}
             live.set_identity_code(ob, z)
+            if self.source == "FILE":  # residual edits keep this map's own detail
+                live.set_edit_source(ob, source_map, source_code, self.map_age or props.age_years)
+            elif self.source == "PRIOR":
+                live.clear_edit_source(ob)
             if self.source == "PRIOR":
                 props.seed = self.seed
             props.detail_strength = self.strength
@@ -103,6 +123,7 @@ class SDVAE_OT_generate(bpy.types.Operator):
         except SdvaeError as e:
             if len(old_code):
                 live.set_identity_code(ob, old_code)
+            live.restore_edit(ob, old_edit)
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         finally:

@@ -78,6 +78,16 @@ class VIEW3D_PT_sdvae_identity(_FaceSection, bpy.types.Panel):
         row.operator("sdvae.generate", text="Stored Code", icon="DECORATE_KEYFRAME").source = "STORED"
         n = len(props.identity_code)
         layout.label(text=f"Identity code: {n} values" if n else "No identity yet: generate one", icon="INFO")
+        col = layout.column(align=True)
+        row = col.row(align=True)
+        row.enabled = props.source_map is not None  # sampled identities always decode directly
+        row.prop(props, "edit_mode", expand=True)
+        if props.source_map is None:
+            col.label(text="Sampled identity: decoded directly")
+        else:
+            col.prop(props, "source_age_years")
+            keys = sum(abs(v.value) > 1e-4 for v in props.source_code)
+            col.label(text=f"Source: {props.source_map.name} ({'neutral' if not keys else f'{keys} keys'})")
         err = live.last_error(ob)
         if err:
             layout.label(text=err[:120], icon="ERROR")

@@ -5,6 +5,7 @@
     z = model.encode(map_mm)                         # (Z,) identity code of a (H, W) map in mm
     old_smile = model.decode(z, {"mouthSmile_L": 0.8, "mouthSmile_R": 0.8}, age_years=70)   # (H, W) mm
     z_new = model.sample(4, seed=0)                  # (4, Z) identities from the latent prior
+    older = model.edit(scan_mm, target_age_years=70, source_age_years=40)   # scan + G(z, 70) - G(z, 40)
 
 Expressions are a (E,) code over the face model's blendshape names (`model.expression_names`), a dict of
 name -> value, or a "name=value,..." string. Ages are in years (16-68 trained; outside extrapolates).
@@ -97,6 +98,46 @@ class DetailModel:
             )
         maps = out[:, 0].numpy()
         return maps[0] if single else maps
+
+    def edit(
+        self,
+        source_map_mm,
+        z_id=None,
+        source_expression=None,
+        source_age_years: float | np.ndarray = 30.0,
+        target_expression=None,
+        target_age_years: float | np.ndarray = 30.0,
+        mode: str = "residual",
+    ) -> np.ndarray:
+        """A map (H, W) or maps (B, H, W) in mm moved to a target expression and age.
+
+        "residual" (default; for maps from a file, scan or fit): source + G(z, target) - G(z, source): the map
+        keeps its own detail and gains the model's change; at the source state it comes back exactly. "direct":
+        G(z, target). `z_id` None: the maps' own codes (encoded). Expressions as in `decode`; the source state is
+        what the map shows (neutral and 30 years unless given)."""
+        from .runtime import EDIT_MODES, residual_edit
+
+        if mode not in EDIT_MODES:
+            raise ShapeError(f"edit mode must be one of {EDIT_MODES}, got {mode!r}")
+        x = np.asarray(source_map_mm, np.float32)
+        single = x.ndim == 2
+        x = x[None] if single else x
+        if x.ndim != 3 or x.shape[1:] != (self.size, self.size):
+            raise ShapeError(f"maps must be ({self.size}, {self.size}) or (B, {self.size}, {self.size}), got {x.shape}")
+        z = self.encode(x) if z_id is None else np.atleast_2d(np.asarray(z_id, np.float32))
+        if len(z) != len(x):
+            raise ShapeError(f"{len(x)} source maps but {len(z)} identity codes: give one code per map")
+        target = self.decode(z, target_expression, target_age_years)
+        if mode == "direct":
+            return target[0] if single else target
+        source = self.decode(z, source_expression, source_age_years)
+        b, e = len(z), len(self.expression_names)
+        codes = [np.broadcast_to(self.expression(spec), (b, e)) for spec in (source_expression, target_expression)]
+        ages = [np.broadcast_to(np.asarray(a, np.float32), (b,)) for a in (source_age_years, target_age_years)]
+        same = np.all(codes[0] == codes[1], axis=1) & (ages[0] == ages[1])
+        source[same] = target[same]  # at the source state the edit is the map itself, whatever the batch order
+        out = residual_edit(x, target, source)
+        return out[0] if single else out
 
     def sample(self, n: int = 1, seed: int = 0) -> np.ndarray:
         """(n, Z) identity codes drawn from the latent prior (a standard normal if the model has none)."""

@@ -314,7 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="evaluate runs against PCA and bilinear baselines on held-out identities",
         description="Reproduce the paper's Table 1 / Fig. 4 (test RMSE against latent size, RMSE "
         "under noise), Table 2 (disentanglement with and without L_dis) and an age-"
-        "disentanglement score; writes OUT/eval.json, eval.md and eval.png.",
+        "disentanglement score, and editing scores (a neutral map encoded and moved to the 20 expressions and to "
+        "±20 years, directly and as a residual edit, against the generator's truth); writes OUT/eval.json, eval.md "
+        "and eval.png.",
     )
     p.add_argument("--run", required=True, help="the main run (with L_dis)")
     p.add_argument("--data", required=True, help="the corpus")
@@ -323,7 +325,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--without", help="the ablation run trained without L_dis")
     p.add_argument("--latent-sizes", type=int, nargs="*", help="baseline latent sizes (default: the runs' sizes)")
     p.add_argument("--json", action="store_true", help="print eval.json")
-    p.add_argument("--ict-facekit", metavar="PATH", help="face model for the generator (age scores)")
+    p.add_argument("--ict-facekit", metavar="PATH", help="face model for the generator (age and editing scores)")
+    p.add_argument(
+        "--only",
+        choices=("all", "edits"),
+        default="all",
+        help="edits: only the editing scores (direct and residual edits against the generator's truth and "
+        "simple predictors), Table 2 normalised and the code swap, for --run; skips the baselines' fits, the "
+        "sweep and the noise tables (a few minutes for 60 test identities). Default: all",
+    )
+    p.add_argument(
+        "--max-identities", type=int, metavar="N", help="evaluate the first N test identities only (quick checks)"
+    )
     p.set_defaults(func=_model("cmd_eval"))
 
     p = sub.add_parser(

@@ -4,6 +4,7 @@ that runs on onnxruntime without torch when it can, on torch otherwise, with a c
     rt = load_runtime("default")                    # backend "onnxruntime" when it is importable
     z = rt.sample(seed=3)                           # (Z,) from the checkpoint's latent prior
     m = rt.decode(z, code, age_years=45.0)          # (H, W) float32 mm; the same inputs never decode twice
+    e = rt.edit(scan_mm, z, code0, 45.0, code, 70.0)  # a residual edit: scan + G(z, target) - G(z, source)
 
 The ONNX files live next to the checkpoint (`X.safetensors` -> `X.decoder.onnx`, `X.encoder.onnx`) and record the
 checkpoint's SHA-256; missing or stale ones are exported with torch when torch is installed (into the user cache
@@ -28,6 +29,17 @@ from .errors import CheckpointError, MissingDependencyError, ShapeError
 log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "onnxruntime", "torch")
+EDIT_MODES = ("residual", "direct")
+
+
+def residual_edit(source_map_mm, decoded_target_mm, decoded_source_mm) -> np.ndarray:
+    """source + (G(z, target) - G(z, source)): a map keeps its own detail and gains the model's change.
+
+    The difference is taken first, so at the source state (equal decodings) the result is the source itself,
+    bit for bit. Shapes broadcast: (H, W) or (B, H, W), float32 mm."""
+    x = np.asarray(source_map_mm, np.float32)
+    change = np.asarray(decoded_target_mm, np.float32) - np.asarray(decoded_source_mm, np.float32)
+    return (x + change).astype(np.float32, copy=False)
 
 
 def normalise_age(age_years):
@@ -267,6 +279,39 @@ class DetailRuntime:
 
     def clear_cache(self) -> None:
         self._cache.clear()
+
+    def edit(
+        self,
+        source_map_mm,
+        z,
+        source_code,
+        source_age_years: float,
+        target_code,
+        target_age_years: float,
+        mode: str = "residual",
+    ) -> np.ndarray:
+        """A map at a new expression and age: (H, W) float32 mm.
+
+        "residual" (for a map that came from a file, scan or fit): source + G(z, target) - G(z, source), which
+        keeps the map's own detail and returns it exactly at its source state; "direct": G(z, target), what the
+        model makes of the identity code alone. `z` None: the source map's own code (encoded). Both decodings come
+        through the cache, so an animation decodes the source state once."""
+        if mode not in EDIT_MODES:
+            raise ShapeError(f"edit mode must be one of {EDIT_MODES}, got {mode!r}")
+        x = np.asarray(source_map_mm, np.float32)
+        if x.shape != (self.size, self.size):
+            raise ShapeError(
+                f"the source map is {x.shape}, this model edits ({self.size}, {self.size}) maps: resample it "
+                "(runtime.resize_map) first"
+            )
+        if not np.isfinite(x).all():
+            raise ShapeError("the source map contains NaN or infinity")
+        if z is None:
+            z = self.encode(x)
+        target = self.decode(z, target_code, target_age_years)
+        if mode == "direct":
+            return target
+        return residual_edit(x, target, self.decode(z, source_code, source_age_years))
 
     # ------------------------------------------------------------------------------------------------------ encode
     def encode(self, map_mm) -> np.ndarray:

@@ -181,6 +181,8 @@ def cmd_eval(args) -> int:
         without=args.without,
         latent_sizes=args.latent_sizes,
         face_model=args.ict_facekit,
+        only=args.only,
+        max_identities=args.max_identities,
     )
     if args.json:
         print(json.dumps(report, indent=2))

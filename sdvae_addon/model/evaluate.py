@@ -13,6 +13,9 @@ Definitions (all RMSE in mm, pooled over the face mask's texels of every test ma
 - age: render test identities with the generator at several ages (neutral), encode each, decode all at one fixed
   age: the per-texel spread (as above; lower = codes that do not carry age). Re-ageing: encode at one age, decode
   at another, RMSE against the generator's true map at that age (and, for scale, the RMSE of doing nothing).
+- every RMSE table also carries the zero predictor and the mean map (the mean of every training map), which read
+  no input: a model must beat them to carry anything about the map.
+- editing, Table 2's normalisation and the code swap: `evaluate_edits` (`eval --only edits` runs just those).
 """
 
 from __future__ import annotations
@@ -80,19 +83,15 @@ def sdvae_scores(net, corpus, test_rows, mask, sigmas=NOISE_SIGMAS_MM, seed=0) -
 
 
 def disentanglement(net, corpus, test_ids, mask) -> dict:
-    neutral = corpus.expression_names.index("neutral") if "neutral" in corpus.expression_names else 0
-    stds = []
-    for ident in test_ids:
-        rows = corpus.indices(identity=int(ident))
-        z = _encode(net, corpus.maps(rows))
-        n_rows = rows[corpus.expression[rows] == neutral]
-        code0 = corpus.code[n_rows[0]] if len(n_rows) else np.zeros(corpus.code.shape[1], np.float32)
-        dec = _decode(net, z, np.repeat(code0[None].astype(np.float32), len(z), 0), corpus.age[rows].astype(np.float32))
-        stds.append(_spread(dec, mask))
-    return {"mean_std_mm": float(np.mean(stds)), "median_std_mm": float(np.median(stds)), "identities": len(stds)}
+    """Table 2, with its normalisation by the spread across identities (`evaluate_edits.disentanglement_scores`)."""
+    from .evaluate_edits import NetCodec, disentanglement_scores
+
+    return disentanglement_scores(NetCodec(net), corpus, test_ids, mask)
 
 
-def age_scores(net, corpus, test_ids, mask, model_path=None, ages=AGES, fixed_age=40.0) -> dict | None:
+def age_scores(
+    net, corpus, test_ids, mask, model_path=None, ages=AGES, fixed_age=40.0, mean_map_mm=None
+) -> dict | None:
     """Needs the synthetic generator (ground truth at any age): skipped for other corpora."""
     meta = corpus.meta or {}
     if "seed" not in meta or not str(meta.get("generator", "")).startswith("sdvae synthetic"):
@@ -102,7 +101,7 @@ def age_scores(net, corpus, test_ids, mask, model_path=None, ages=AGES, fixed_ag
 
     gen = DetailGenerator(load_ict(model_path), corpus.size)
     code0 = np.zeros(corpus.code.shape[1], np.float32)
-    spreads, reage, nothing = [], [], []
+    spreads, reage, nothing, zero, mean = [], [], [], [], []
     for ident in test_ids:
         person = gen.identity(int(meta["seed"]), int(ident))
         truth = np.stack([gen.render(person, code0, a) for a in ages])  # (A, H, W)
@@ -114,6 +113,9 @@ def age_scores(net, corpus, test_ids, mask, model_path=None, ages=AGES, fixed_ag
         reaged = _decode(net, young, np.repeat(code0[None], len(ages), 0), np.asarray(ages, np.float32))
         reage.append(rmse_mm(reaged[1:], truth[1:], mask))
         nothing.append(rmse_mm(np.repeat(truth[:1], len(ages) - 1, 0), truth[1:], mask))
+        zero.append(rmse_mm(np.zeros_like(truth[1:]), truth[1:], mask))
+        if mean_map_mm is not None:
+            mean.append(rmse_mm(np.broadcast_to(mean_map_mm, truth[1:].shape), truth[1:], mask))
     return {
         "ages": list(ages),
         "fixed_age": fixed_age,
@@ -121,6 +123,8 @@ def age_scores(net, corpus, test_ids, mask, model_path=None, ages=AGES, fixed_ag
         "spread_median_mm": float(np.median(spreads)),
         "reaging_rmse_mm": float(np.mean(reage)),
         "unchanged_rmse_mm": float(np.mean(nothing)),
+        "zero_rmse_mm": float(np.mean(zero)),
+        "mean_map_rmse_mm": float(np.mean(mean)) if mean else None,
         "identities": len(test_ids),
     }
 
@@ -164,62 +168,111 @@ def baseline_scores(
     return out
 
 
-def evaluate(run, data, out_dir, sweep=(), without=None, latent_sizes=None, face_model=None) -> dict:
-    """Evaluate the run (and sweep / ablation runs) on the corpus' test identities; write the report."""
-    from ..corpus.store import Corpus
-    from . import checkpoint
+def _generator(corpus, face_model):
+    """The synthetic corpus' generator (ground truth at any state), or None for other corpora."""
+    meta = corpus.meta or {}
+    if "seed" not in meta or not str(meta.get("generator", "")).startswith("sdvae synthetic"):
+        return None
+    from ..corpus.generator import DetailGenerator
+    from ..facemodel.ict import load_ict
 
+    return DetailGenerator(load_ict(face_model), corpus.size)
+
+
+def evaluate(
+    run,
+    data,
+    out_dir,
+    sweep=(),
+    without=None,
+    latent_sizes=None,
+    face_model=None,
+    only: str = "all",
+    max_identities: int | None = None,
+) -> dict:
+    """Evaluate the run (and sweep / ablation runs) on the corpus' test identities; write the report.
+
+    `only="edits"`: the editing scores, Table 2 normalised and the code swap of the main run, without the
+    baselines' fits, the sweep and the noise tables. `max_identities`: the first N test identities only."""
+    from ..corpus.store import Corpus
+    from ..errors import ShapeError
+    from . import checkpoint
+    from . import evaluate_edits as edits
+
+    if only not in ("all", "edits"):
+        raise ShapeError(f"--only must be 'all' or 'edits', got {only!r}")
     corpus = Corpus(data)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     main = checkpoint.load(run)
-    runs = {main.config.latent: main}
-    for r in sweep:
-        loaded = checkpoint.load(r)
-        runs[loaded.config.latent] = loaded
-    latent_sizes = sorted(set(latent_sizes or runs))
     mask_path = Path(run) / "face_mask.npy" if Path(run).is_dir() else None
     mask = (
         np.load(mask_path)
         if mask_path and mask_path.exists()
         else np.abs(corpus.maps(corpus.indices("train")[:64])).sum(0) > 0
     )
-    test_rows = corpus.indices("test")
-    test_ids = np.unique(corpus.identity[test_rows])
-    report: dict = {
-        "rmse_test_mm": {"sdvae": {}, "pca": {}, "bilinear": {}},
-        "noise_rmse_mm": {},
-        "disentangle": {},
-        "age": {},
-        "budget": {},
-        "test_identities": len(test_ids),
-        "test_maps": len(test_rows),
-    }
-    for z, loaded in sorted(runs.items()):
-        s = sdvae_scores(loaded.model, corpus, test_rows, mask)
-        report["rmse_test_mm"]["sdvae"][z] = s["rmse"]
-        if loaded is main:
-            report["noise_rmse_mm"]["sdvae"] = s["noise"]
-        report["budget"][f"sdvae_{z}"] = _budget(loaded)
-    base = baseline_scores(corpus, corpus.indices("train"), test_rows, mask, latent_sizes)
-    report["rmse_test_mm"]["pca"] = base["pca"]
-    report["rmse_test_mm"]["bilinear"] = base["bilinear"]
-    report["noise_rmse_mm"]["pca"] = base["noise_pca"]
-    report["noise_rmse_mm"]["bilinear"] = base["noise_bilinear"]
-    report["budget"]["baselines_fit_s"] = base["seconds"]
-    report["disentangle"]["with"] = disentanglement(main.model, corpus, test_ids, mask)
-    if without is not None:
-        ablation = checkpoint.load(without)
-        report["disentangle"]["without"] = disentanglement(ablation.model, corpus, test_ids, mask)
-        report["budget"]["sdvae_without_dis"] = _budget(ablation)
-        report["age"]["without"] = age_scores(ablation.model, corpus, test_ids, mask, face_model)
-    report["age"]["with"] = age_scores(main.model, corpus, test_ids, mask, face_model)
+    test_ids = np.unique(corpus.identity[corpus.indices("test")])
+    if max_identities:
+        test_ids = test_ids[: int(max_identities)]
+    test_rows = corpus.indices("test", identity=test_ids)
+    t0 = time.perf_counter()
+    baselines = edits.training_baselines(corpus)
+    gen = _generator(corpus, face_model)
+    report: dict = {"test_identities": len(test_ids), "test_maps": len(test_rows), "budget": {}}
+    if only == "all":
+        report.update(
+            {"rmse_test_mm": {"sdvae": {}, "pca": {}, "bilinear": {}}, "noise_rmse_mm": {}, "disentangle": {}}
+        )
+        report["age"] = {}
+        runs = {main.config.latent: main}
+        for r in sweep:
+            loaded = checkpoint.load(r)
+            runs[loaded.config.latent] = loaded
+        latent_sizes = sorted(set(latent_sizes or runs))
+        for z, loaded in sorted(runs.items()):
+            s = sdvae_scores(loaded.model, corpus, test_rows, mask)
+            report["rmse_test_mm"]["sdvae"][z] = s["rmse"]
+            if loaded is main:
+                report["noise_rmse_mm"]["sdvae"] = s["noise"]
+            report["budget"][f"sdvae_{z}"] = _budget(loaded)
+        base = baseline_scores(corpus, corpus.indices("train"), test_rows, mask, latent_sizes)
+        report["rmse_test_mm"]["pca"] = base["pca"]
+        report["rmse_test_mm"]["bilinear"] = base["bilinear"]
+        report["noise_rmse_mm"]["pca"] = base["noise_pca"]
+        report["noise_rmse_mm"]["bilinear"] = base["noise_bilinear"]
+        # Predictors that read no input: the same at every latent size and noise level.
+        x = corpus.maps(test_rows)
+        for name, pred in (("zero", np.zeros_like(x)), ("mean map", np.broadcast_to(baselines.mean_map_mm, x.shape))):
+            value = rmse_mm(pred, x, mask)
+            report["rmse_test_mm"][name] = dict.fromkeys(latent_sizes, value)
+            report["noise_rmse_mm"][name] = dict.fromkeys(NOISE_SIGMAS_MM, value)
+        del x
+        report["budget"]["baselines_fit_s"] = base["seconds"]
+        report["disentangle"]["with"] = disentanglement(main.model, corpus, test_ids, mask)
+        if without is not None:
+            ablation = checkpoint.load(without)
+            report["disentangle"]["without"] = disentanglement(ablation.model, corpus, test_ids, mask)
+            report["budget"]["sdvae_without_dis"] = _budget(ablation)
+            report["age"]["without"] = age_scores(
+                ablation.model, corpus, test_ids, mask, face_model, mean_map_mm=baselines.mean_map_mm
+            )
+        report["age"]["with"] = age_scores(
+            main.model, corpus, test_ids, mask, face_model, mean_map_mm=baselines.mean_map_mm
+        )
+    else:
+        report["disentangle"] = {"with": disentanglement(main.model, corpus, test_ids, mask)}
+        report["budget"]["sdvae"] = _budget(main)
+    report["edits"] = (
+        None if gen is None else edits.edit_scores(edits.NetCodec(main.model), corpus, mask, gen, baselines, test_ids)
+    )
+    report["budget"]["eval_s"] = round(time.perf_counter() - t0, 1)
     atomic_write_text(out_dir / "eval.json", json.dumps(report, indent=2))
     atomic_write_text(out_dir / "eval.md", markdown(report))
-    try:
-        plot(report, out_dir / "eval.png")
-    except ImportError:
-        pass
+    if only == "all":
+        try:
+            plot(report, out_dir / "eval.png")
+        except ImportError:
+            pass
     return report
 
 
@@ -250,31 +303,48 @@ def _budget(loaded) -> dict:
 
 
 def markdown(r: dict) -> str:
-    sizes = sorted({int(z) for m in r["rmse_test_mm"].values() for z in m})
-    lines = ["| test RMSE (mm) | " + " | ".join(f"Z = {z}" for z in sizes) + " |", "|---|" + "---|" * len(sizes)]
-    for model, vals in r["rmse_test_mm"].items():
-        cells = [f"{vals[z]:.4f}" if z in vals else "–" for z in sizes]
-        lines.append(f"| {model} | " + " | ".join(cells) + " |")
-    sig = sorted({float(s) for m in r["noise_rmse_mm"].values() for s in m})
-    lines += [
-        "",
-        "| RMSE under noise (mm) | " + " | ".join(f"σ = {s:g} mm" for s in sig) + " |",
-        "|---|" + "---|" * len(sig),
-    ]
-    for model, vals in r["noise_rmse_mm"].items():
-        lines.append(f"| {model} | " + " | ".join(f"{vals[s]:.4f}" if s in vals else "–" for s in sig) + " |")
-    lines += ["", "| disentanglement (std of decodings at neutral, mm) | mean | median |", "|---|---|---|"]
-    for k, v in r["disentangle"].items():
-        lines.append(f"| {k} L_dis | {v['mean_std_mm']:.4f} | {v['median_std_mm']:.4f} |")
-    for k, v in r["age"].items():
+    from .evaluate_edits import markdown as edits_markdown
+
+    lines: list[str] = []
+    if "rmse_test_mm" in r:
+        sizes = sorted({int(z) for m in r["rmse_test_mm"].values() for z in m})
+        lines += ["| test RMSE (mm) | " + " | ".join(f"Z = {z}" for z in sizes) + " |", "|---|" + "---|" * len(sizes)]
+        for model, vals in r["rmse_test_mm"].items():
+            vals = {int(z): v for z, v in vals.items()}
+            cells = [f"{vals[z]:.4f}" if z in vals else "–" for z in sizes]
+            lines.append(f"| {model} | " + " | ".join(cells) + " |")
+        sig = sorted({float(s) for m in r["noise_rmse_mm"].values() for s in m})
+        lines += [
+            "",
+            "| RMSE under noise (mm) | " + " | ".join(f"σ = {s:g} mm" for s in sig) + " |",
+            "|---|" + "---|" * len(sig),
+        ]
+        for model, vals in r["noise_rmse_mm"].items():
+            vals = {float(s): v for s, v in vals.items()}
+            lines.append(f"| {model} | " + " | ".join(f"{vals[s]:.4f}" if s in vals else "–" for s in sig) + " |")
+    if r.get("disentangle"):
+        lines += [
+            "",
+            "| disentanglement (std of decodings at neutral, mm) | mean | median | normalised |",
+            "|---|---|---|---|",
+        ]
+        for k, v in r["disentangle"].items():
+            norm = "undefined" if v.get("normalised") is None else f"{v['normalised']:.3f}"
+            lines.append(f"| {k} L_dis | {v['mean_std_mm']:.4f} | {v['median_std_mm']:.4f} | {norm} |")
+    for k, v in r.get("age", {}).items():
         if v:
+            mean = "–" if v.get("mean_map_rmse_mm") is None else f"{v['mean_map_rmse_mm']:.4f}"
             lines += [
                 "",
                 f"Age ({k} L_dis): spread at a fixed age {v['spread_mm']:.4f} mm; re-ageing RMSE "
-                f"{v['reaging_rmse_mm']:.4f} mm (unchanged map: {v['unchanged_rmse_mm']:.4f} mm).",
+                f"{v['reaging_rmse_mm']:.4f} mm (unchanged map: {v['unchanged_rmse_mm']:.4f} mm, zero: "
+                f"{v['zero_rmse_mm']:.4f} mm, mean map: {mean} mm).",
             ]
+    section = edits_markdown(r.get("edits"), r.get("disentangle"))
+    if section:
+        lines += ["", section.rstrip("\n")]
     lines += ["", "Budget: " + "; ".join(f"{k}: {v}" for k, v in r["budget"].items())]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines).lstrip("\n") + "\n"
 
 
 def plot(r: dict, path: Path) -> None:
