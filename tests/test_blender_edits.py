@@ -11,9 +11,9 @@ bpy = pytest.importorskip("bpy")
 
 
 def _face_from_map(addon, rt, tmp_path, map_age=40.0, map_expression=""):
-    from sdvae_addon.detail.mapio import write_exr
-
     from test_blender_live import make_face
+
+    from sdvae_addon.detail.mapio import write_exr
 
     ob = make_face(addon, seed=2)
     # A "scan": a decoded identity plus fine ridges the decoder cannot make, so residual and direct differ.

@@ -51,9 +51,34 @@ def test_eval_report(ict_model, tmp_path):
         == 0
     )
     r = json.loads((tmp_path / "report" / "eval.json").read_text())
-    assert set(r["rmse_test_mm"]) == {"sdvae", "pca", "bilinear"}
+    assert set(r["rmse_test_mm"]) == {"sdvae", "pca", "bilinear", "zero", "mean map"}
+    # The predictors that read no input: the same at every latent size and noise level, and the zero predictor's
+    # RMSE is the test maps' own RMS.
+    from sdvae_addon.corpus.store import Corpus
+
+    corpus = Corpus(tmp_path / "corpus")
+    x = corpus.maps(corpus.indices("test"))
+    mask = np.abs(corpus.maps(corpus.indices("train")[:64])).sum(0) > 0
+    assert (
+        r["rmse_test_mm"]["zero"]["4"]
+        == r["rmse_test_mm"]["zero"]["8"]
+        == pytest.approx(float(np.sqrt(np.mean(np.square(x[:, mask].astype(np.float64))))), rel=1e-5)
+    )
+    assert set(r["noise_rmse_mm"]["mean map"].values()) == {r["rmse_test_mm"]["mean map"]["8"]}
+    assert r["age"]["with"]["zero_rmse_mm"] > 0 and r["age"]["with"]["mean_map_rmse_mm"] > 0
+    # Editing: the generator's own maps as sources (they equal the corpus' within float16), residual edits exact
+    # at the source state, unchanged = the true change.
+    e = r["edits"]
+    assert e["identities"] == 1 and e["source"]["corpus"] == 1
+    assert e["per_expression_rmse_mm"]["neutral"]["residual"] < 1e-3
+    for k in e["kinds"].values():
+        assert k["methods"]["unchanged"]["rmse_mm"] == pytest.approx(k["rms_true_change_mm"], rel=1e-6)
+    assert r["disentangle"]["with"]["normalised"] is None  # one test identity: no spread across identities
+    assert not r["disentangle"]["with"]["decoder_ignores_identity"]
+    assert "## Editing (1 test identities" in (tmp_path / "report" / "eval.md").read_text()
     assert set(r["rmse_test_mm"]["pca"]) == {"4", "8"} == set(r["rmse_test_mm"]["sdvae"])
-    assert set(r["noise_rmse_mm"]) == {"sdvae", "pca", "bilinear"} and len(r["noise_rmse_mm"]["pca"]) == 3
+    assert set(r["noise_rmse_mm"]) == {"sdvae", "pca", "bilinear", "zero", "mean map"}
+    assert len(r["noise_rmse_mm"]["pca"]) == 3
     assert set(r["disentangle"]) == {"with", "without"} and r["disentangle"]["with"]["mean_std_mm"] >= 0
     assert r["age"]["with"]["spread_mm"] >= 0 and r["age"]["with"]["unchanged_rmse_mm"] > 0
     assert r["budget"]["sdvae_8"]["samples"] == 32 and r["test_identities"] == 1
@@ -65,3 +90,11 @@ def test_eval_report(ict_model, tmp_path):
     assert (tmp_path / "report" / "eval.md").read_text().startswith("| test RMSE (mm) |")
     assert (tmp_path / "report" / "eval.png").stat().st_size > 1000
     assert np.isfinite(r["rmse_test_mm"]["bilinear"]["8"])
+    # --only edits: the editing section alone, for the main run, without the baselines' fits.
+    out = tmp_path / "edits"
+    args = ["eval", "--run", str(tmp_path / "with"), "--data", str(tmp_path / "corpus"), "--out", str(out)]
+    assert main([*args, "--only", "edits"]) == 0
+    only = json.loads((out / "eval.json").read_text())
+    assert "rmse_test_mm" not in only and only["edits"]["kinds"] == e["kinds"]
+    assert only["disentangle"]["with"]["mean_std_mm"] == pytest.approx(r["disentangle"]["with"]["mean_std_mm"])
+    assert (out / "eval.md").read_text().startswith("| disentanglement") and not (out / "eval.png").exists()

@@ -354,10 +354,10 @@ def edit_scores(
 
 def _spread(maps: np.ndarray, mask: np.ndarray) -> float:
     """Mean over the mask of the per-texel standard deviation across maps (K, H, W)."""
-    return float(maps.std(axis=0)[mask].mean())
+    return float(np.asarray(maps, np.float64).std(axis=0)[mask].mean())  # float64: equal maps spread exactly 0
 
 
-def disentanglement_scores(codec: Codec, corpus, test_ids, mask, floor_mm: float = 1e-9) -> dict:
+def disentanglement_scores(codec: Codec, corpus, test_ids, mask, floor_mm: float = 1e-7) -> dict:
     """Table 2 with its normalisation (see the module docstring); the ratio is None (undefined) when the decoder's
     neutral maps do not vary across identities."""
     mask = np.asarray(mask, bool)
@@ -383,14 +383,15 @@ def disentanglement_scores(codec: Codec, corpus, test_ids, mask, floor_mm: float
         raise InputFileError(f"{corpus.path}: no test identity has a neutral map; Table 2 needs one per identity")
     across = _spread(np.stack(decoded_neutral), mask) if len(within) > 1 else 0.0
     truth_across = _spread(np.stack(truth_neutral), mask) if len(within) > 1 else 0.0
-    ignores = across <= floor_mm
+    ignores = len(within) > 1 and across <= floor_mm
+    undefined = len(within) < 2 or ignores
     return {
         "mean_std_mm": float(np.mean(within)),
         "median_std_mm": float(np.median(within)),
         "identities": len(within),
         "across_identities_std_mm": across,
-        "normalised": None if ignores else float(np.mean(within) / across),
-        "normalised_median": None if ignores else float(np.median(within) / across),
+        "normalised": None if undefined else float(np.mean(within) / across),
+        "normalised_median": None if undefined else float(np.median(within) / across),
         "decoder_ignores_identity": bool(ignores),
         "truth_within_std_mm": float(np.mean(truth_within)),
         "truth_across_std_mm": truth_across,
@@ -402,7 +403,7 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
     """The readable section of eval.md for the editing and weak-model scores."""
     lines: list[str] = []
     if edits:
-        src = edits["source"]
+        src, per = edits["source"], edits["per_expression_rmse_mm"]
         lo, hi = edits["target_ages_clipped_to"]
         lines += [
             f"## Editing ({edits['identities']} test identities, against the generator's truth)",
@@ -410,8 +411,8 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
             f"Source: each identity's neutral map, from the corpus for {src['corpus']} identities (equal to the "
             f"generator's render within {src['tolerance_mm']:g} mm RMS; largest difference "
             f"{src['corpus_vs_render_rms_mm_max']:.2g} mm), rendered for {src['render']}. Encoded, then moved to the "
-            f"19 other expressions at its age, and to its age ± {edits['age_step_years']:g} years (clipped to "
-            f"{lo:g}–{hi:g}) at neutral. Reconstruction of the neutral map itself (direct): "
+            f"{len(per) - 1} other expressions at its age, and to its age ± {edits['age_step_years']:g} years "
+            f"(clipped to {lo:g}–{hi:g}) at neutral. Reconstruction of the neutral map itself (direct): "
             f"{edits['reconstruction_rmse_mm']:.4f} mm. Band: wavelengths {edits['band_texels'][0]:g}–"
             f"{edits['band_texels'][1]:g} texels. Captured = Σ⟨Δp, Δt⟩ / Σ‖Δt‖² (share of the true change reproduced); "
             "R² = 1 − Σ‖p − y‖² / Σ‖Δt‖² (0 = as good as leaving the map unchanged).",
@@ -434,7 +435,6 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
                     for k in ("rms_ratio", "band_power_ratio", "change_captured", "change_r2")
                 ]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        per = edits["per_expression_rmse_mm"]
         cols = ("true_change", "unchanged", "mean delta", "direct", "residual")
         lines += ["", "| RMSE per expression (mm) | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
         for name, v in per.items():
@@ -442,22 +442,26 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
         s = edits["code_swap"]
         ratio = "–" if s["cost_ratio"] is None else f"{s['cost_ratio']:.3f}×"
         signal = "–" if s["identity_signal"] is None else f"{s['identity_signal']:.3f}"
-        lines += [
-            "",
-            f"Code swap ({s['pairs']} pairs, 20 expressions each): decoding with the previous test identity's code "
-            f"gives RMSE {s['swapped_rmse_mm']:.4f} mm against {s['own_rmse_mm']:.4f} mm with the map's own code "
-            f"({ratio}, +{s['cost_mm']:.4f} mm); a perfect model would go from 0 to "
-            f"{s['perfect_model_swapped_rmse_mm']:.4f} mm. The two decodings differ by {signal} of the two "
-            "identities' true difference (RMS).",
-        ]
+        if not s["pairs"]:
+            lines += ["", "Code swap: needs two test identities."]
+        else:
+            lines += [
+                "",
+                f"Code swap ({s['pairs']} pairs, {len(per)} expressions each): decoding with the previous test "
+                f"identity's code gives RMSE {s['swapped_rmse_mm']:.4f} mm against {s['own_rmse_mm']:.4f} mm with "
+                f"the map's own code ({ratio}, {s['cost_mm']:+.4f} mm); a perfect model would go from 0 to "
+                f"{s['perfect_model_swapped_rmse_mm']:.4f} mm. The two decodings differ by {signal} of the two "
+                "identities' true difference (RMS).",
+            ]
     if disentangle:
         lines += [""]
         for k, d in disentangle.items():
-            norm = (
-                "undefined (the decoder's neutral maps do not depend on the identity code)"
-                if d["normalised"] is None
-                else f"{d['normalised']:.3f}"
-            )
+            if d["normalised"] is not None:
+                norm = f"{d['normalised']:.3f}"
+            elif d["decoder_ignores_identity"]:
+                norm = "undefined (the decoder's neutral maps do not depend on the identity code)"
+            else:
+                norm = "undefined (one test identity)"
             truth = "–" if d["truth_normalised"] is None else f"{d['truth_normalised']:.3f}"
             lines.append(
                 f"Disentanglement normalised ({k} L_dis): spread {d['mean_std_mm']:.4f} mm / spread across identities "
