@@ -249,7 +249,36 @@ def build_parser() -> argparse.ArgumentParser:
         default=True,
         help="train with the discriminators (L_dis); --no-disentangle is the ablation",
     )
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bfloat16 autocast")
+    p.add_argument(
+        "--bf16",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="bfloat16 autocast: auto (default) times it against fp32 once and uses it only where it is faster",
+    )
+    p.add_argument("--no-bf16", dest="bf16", action="store_const", const="off", help=argparse.SUPPRESS)
+    p.add_argument("--kl-weight", type=float, default=0.01, help="weight of the KL term (default 0.01)")
+    p.add_argument("--lambda-max", type=float, default=9.0, help="gradient-reversal factor after annealing (9)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--decoder-channels",
+        type=int,
+        nargs="+",
+        metavar="C",
+        help="decoder widths per level, fine (256²) to coarse (default: 8 16 32 64 128 256, as the encoder)",
+    )
+    g.add_argument("--fine-channels", type=int, metavar="N", help="decoder width of the 128² and 256² stages (8)")
+    p.add_argument(
+        "--stream",
+        action="store_true",
+        help="train on identities generated without end (the corpus' generator settings); --data still validates",
+    )
+    p.add_argument(
+        "--stream-seed", type=int, help="generator seed of the stream (default: 1000 + the corpus seed; never a corpus seed)"
+    )
+    p.add_argument("--stream-reuse", type=int, default=4, help="uses of each generated map (default 4)")
+    p.add_argument("--stream-window", type=int, default=16, help="identities in training at once (default 16)")
+    p.add_argument("--stream-workers", type=int, default=1, help="generator processes (0: in the training process)")
+    p.add_argument("--ict-facekit", metavar="PATH", help="face model for --stream's generator (default: search order)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-every", type=int, default=500, help="validation RMSE every N steps")
     p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps")

@@ -12,18 +12,27 @@ def cmd_train(args) -> int:
     from ..model.net import ModelConfig
     from ..model.train import TrainConfig, train
 
-    mcfg = ModelConfig(size=args.size, latent=args.latent)
+    mcfg = ModelConfig(size=args.size, latent=args.latent, decoder_channels=args.decoder_channels)
+    if args.fine_channels is not None:
+        mcfg = mcfg.with_fine_channels(args.fine_channels)
     tcfg = TrainConfig(
         steps=args.steps,
         minutes=args.minutes,
         batch=args.batch,
         lr=args.lr,
+        kl_weight=args.kl_weight,
+        lambda_max=args.lambda_max,
         disentangle=args.disentangle,
         bf16=args.bf16,
         seed=args.seed,
         val_every=args.val_every,
         ckpt_every=args.ckpt_every,
         anneal_steps=args.anneal_steps,
+        stream=args.stream,
+        stream_seed=args.stream_seed,
+        stream_reuse=args.stream_reuse,
+        stream_window=args.stream_window,
+        stream_workers=args.stream_workers,
     )
     import torch
     from tqdm import tqdm
@@ -41,13 +50,17 @@ def cmd_train(args) -> int:
         )
     bar = tqdm(total=args.steps, desc="train", unit="step", disable=None or int(os.environ.get("RANK", "0")) != 0)
     last = None
-    for row in train(args.data, args.out, mcfg, tcfg, resume=args.resume):
+    for row in train(args.data, args.out, mcfg, tcfg, resume=args.resume, face_model=args.ict_facekit):
         if bar.n == 0 and row["step"] > 1:
             bar.update(row["step"] - 1)
         bar.update(1)
         post = {"rec": f"{row['rec']:.3f}"}
-        if "val_rmse_mm" in row:
-            post["val_rmse_mm"] = f"{row['val_rmse_mm']:.4f}"
+        if "stream_identities" in row:
+            post["ids"] = f"{row['stream_identities']}x{row['stream_uses_per_map']:.1f}"
+            post["wait_s"] = f"{row['stream_wait_s']:.0f}"
+        for key in ("train_rmse_mm", "val_rmse_mm"):
+            if key in row:
+                post[key] = f"{row[key]:.4f}"
         bar.set_postfix(post)
         last = row
     bar.close()

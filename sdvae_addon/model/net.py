@@ -30,6 +30,9 @@ class ModelConfig:
     disc_hidden: int = 256  # discriminator MLP width
     map_scale_mm: float = 0.1  # maps are divided by this inside the network
     positional: bool = True  # learned per-texel feature maps in the decoder (the maps have a fixed UV layout)
+    # The decoder's own widths, fine to coarse like `channels` (None: the same as the encoder's). A capacity knob:
+    # the finest levels (128², 256²) cost most of the decoder's FLOPs.
+    decoder_channels: tuple[int, ...] | None = None
 
     def __post_init__(self):
         if self.size < 16 or self.size & (self.size - 1):
@@ -48,10 +51,33 @@ class ModelConfig:
                 if levels <= len(self.channels)
                 else tuple(self.channels) + (self.channels[-1],) * (levels - len(self.channels)),
             )
+        if self.decoder_channels is not None:
+            dec = tuple(int(c) for c in self.decoder_channels)
+            if any(c < 1 for c in dec):
+                raise ShapeError(f"decoder channels must be positive, got {list(dec)}")
+            n = len(self.channels)
+            # Same adaptation as `channels`: keep the finest levels, repeat the coarsest one.
+            dec = dec[:n] if len(dec) >= n else dec + (dec[-1],) * (n - len(dec))
+            object.__setattr__(self, "decoder_channels", dec)
+
+    @property
+    def decoder_widths(self) -> tuple[int, ...]:
+        """The decoder's channels per level, fine to coarse."""
+        return self.decoder_channels if self.decoder_channels is not None else self.channels
+
+    def with_fine_channels(self, n: int, levels: int = 2) -> ModelConfig:
+        """This configuration with the decoder's `levels` finest stages (128² and 256² at size 256) n wide."""
+        widths = list(self.decoder_widths)
+        widths[:levels] = [int(n)] * min(levels, len(widths))
+        return dataclasses.replace(self, decoder_channels=tuple(widths))
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["channels"] = list(self.channels)
+        if self.decoder_channels is None:
+            del d["decoder_channels"]  # unchanged files for the default: checkpoints and ONNX metadata compare equal
+        else:
+            d["decoder_channels"] = list(self.decoder_channels)
         return d
 
     @classmethod
@@ -62,8 +88,9 @@ class ModelConfig:
             raise ShapeError(f"unknown model settings {sorted(unknown)}: the checkpoint is from a newer version")
         d = dict(d)
         d.setdefault("positional", False)  # checkpoints from before the positional maps
-        if "channels" in d:
-            d["channels"] = tuple(int(c) for c in d["channels"])
+        for key in ("channels", "decoder_channels"):
+            if d.get(key) is not None:
+                d[key] = tuple(int(c) for c in d[key])
         return cls(**d)
 
 
@@ -103,7 +130,7 @@ class Decoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        chans = list(reversed(cfg.channels))  # coarse to fine
+        chans = list(reversed(cfg.decoder_widths))  # coarse to fine
         cond = cfg.latent + cfg.expressions + 1
         self.bottleneck = cfg.bottleneck
         self.c0 = chans[0]

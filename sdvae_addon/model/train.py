@@ -4,7 +4,9 @@ pairs.
 
 `train()` is a generator of per-step statistics. Everything random is a function of (seed, step, rank): the batch
 order, the reparameterisation noise and the permutation. So a run resumed from its last checkpoint continues at the
-same step with the same result. Runs unchanged under `torchrun --nproc-per-node N` (DistributedDataParallel: gloo
+same step with the same result. The batches come from the corpus' training split or, with `stream`, from identities
+generated without end (stream.py: also a function of the step); the corpus' held-out identities validate either.
+bf16 autocast is decided by a measured probe (precision.py) unless forced. Runs unchanged under `torchrun --nproc-per-node N` (DistributedDataParallel: gloo
 on CPU, NCCL with CUDA); rank 0 writes checkpoints, curves and the history.
 """
 
@@ -16,6 +18,7 @@ import logging
 import math
 import os
 import time
+from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -42,7 +45,9 @@ class TrainConfig:
     lambda_max: float = 9.0  # gradient-reversal factor after annealing
     anneal_steps: int = 4000  # λ follows the DANN schedule 2/(1+exp(-10 p)) - 1 over these steps
     disentangle: bool = True  # False: the ablation without L_dis
-    bf16: bool = True  # bfloat16 autocast on the CPU (about 2x faster here); CUDA uses it too
+    # bfloat16 autocast: "auto" measures it against fp32 once (precision.py) and uses it only where it is faster
+    # (AMX: about 2x; emulated on AVX2-only CPUs: several times slower); "on" / "off" (or True / False) force it.
+    bf16: str = "auto"
     seed: int = 0
     val_every: int = 500
     ckpt_every: int = 500
@@ -50,9 +55,29 @@ class TrainConfig:
     # Identities held out of the training split for validation and model selection (the test split stays unseen:
     # `eval` reports on it). The checkpoint with the lowest validation RMSE is kept as best.safetensors.
     val_identities: int = 30
+    # Train on identities generated without end (stream.py) instead of the corpus' training split; the corpus
+    # still validates and selects the model, and lends its generator settings (size, misalign_px, align).
+    stream: bool = False
+    stream_seed: int | None = None  # generator seed of the stream (None: 1000 + the corpus seed; never a corpus seed)
+    stream_reuse: int = 4  # uses of each generated map before its identity leaves
+    stream_window: int = 16  # identities in training at once
+    stream_workers: int = 1  # generator processes (0: generate in the training process)
+
+    def __post_init__(self):
+        from .precision import normalise_setting
+
+        object.__setattr__(self, "bf16", normalise_setting(self.bf16))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def stream_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("stream", "stream_seed", "stream_reuse", "stream_window")}
 
 
 def grl_lambda(step: int, cfg: TrainConfig) -> float:
@@ -146,8 +171,11 @@ def face_mask(corpus, rows: np.ndarray) -> np.ndarray:
     return acc
 
 
-def validate(model, corpus, rows: np.ndarray, mask: np.ndarray, batch: int = 24) -> float:
-    """RMSE (mm, inside the face mask) of reconstructing maps from their posterior means and true conditions."""
+def rmse_mm(model, batches, mask: np.ndarray) -> float:
+    """RMSE (mm, inside the face mask) of reconstructing maps from their posterior means and true conditions.
+
+    `batches` yields (maps (n, H, W) float32 mm, codes (n, E) float32, ages (n,) float32 years).
+    """
     import torch
 
     net = model.module if hasattr(model, "module") else model
@@ -155,24 +183,65 @@ def validate(model, corpus, rows: np.ndarray, mask: np.ndarray, batch: int = 24)
     err, count = 0.0, 0
     m = torch.from_numpy(mask)
     with torch.no_grad():
-        for k in range(0, len(rows), batch):
-            idx = rows[k : k + batch]
-            x = torch.from_numpy(corpus.maps(idx)).float()[:, None]
-            codes = torch.from_numpy(corpus.code[idx]).float()
-            ages = torch.from_numpy(normalise_age(corpus.age[idx].astype(np.float32)))
+        for maps, codes, ages in batches:
+            x = torch.from_numpy(np.asarray(maps, np.float32))[:, None]
             mu, _ = net.encode(x)
-            y = net.decode(mu, codes, ages)
+            y = net.decode(mu, torch.from_numpy(codes).float(), torch.from_numpy(normalise_age(ages.astype(np.float32))))
             err += float(((y - x)[:, 0][:, m] ** 2).sum())
-            count += int(m.sum()) * len(idx)
+            count += int(m.sum()) * len(x)
     net.train()
     return math.sqrt(err / max(count, 1))
 
 
-def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool = False) -> Iterator[dict]:
-    """Train on the corpus at `data`, writing to the run folder `out`; yields statistics every step."""
+def validate(model, corpus, rows: np.ndarray, mask: np.ndarray, batch: int = 24) -> float:
+    """Validation RMSE (mm, inside the face mask) on corpus rows (see `rmse_mm`)."""
+
+    def batches():
+        for k in range(0, len(rows), batch):
+            idx = rows[k : k + batch]
+            yield corpus.maps(idx), corpus.code[idx], corpus.age[idx]
+
+    return rmse_mm(model, batches(), mask)
+
+
+class CorpusBatches:
+    """The batches of the corpus' training rows: a seeded permutation per epoch (`batch_indices`)."""
+
+    def __init__(self, corpus, rows: np.ndarray, cfg: TrainConfig, world: int, rank: int):
+        self.corpus, self.rows, self.cfg, self.world, self.rank = corpus, rows, cfg, world, rank
+
+    def batch(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(maps (B, H, W) float32 mm, codes (B, E) float32, ages (B,) float32 years)."""
+        rows = self.rows[batch_indices(step, len(self.rows), self.cfg.batch, self.world, self.rank, self.cfg.seed)]
+        return self.corpus.maps(rows), self.corpus.code[rows], self.corpus.age[rows]
+
+    def stats(self, steps: int, elapsed_s: float) -> dict:
+        return {}
+
+    def close(self) -> None:
+        pass
+
+
+def _stream_batches(corpus, cfg: TrainConfig, world: int, rank: int, face_model):
+    from .stream import GeneratorSettings, IdentityStream, StreamBatches, StreamSchedule, stream_seed
+
+    seed = stream_seed(corpus, cfg.stream_seed)
+    settings = GeneratorSettings.of_corpus(corpus, seed, face_model)
+    schedule = StreamSchedule(
+        cfg.seed, cfg.batch, len(corpus.expression_names), cfg.stream_window, cfg.stream_reuse, world, rank
+    )
+    return StreamBatches(schedule, IdentityStream(settings, cfg.stream_workers)), settings
+
+
+def train(
+    data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool = False, face_model: str | None = None
+) -> Iterator[dict]:
+    """Train on the corpus at `data` (or, with cfg.stream, on generated identities, validating on the corpus),
+    writing to the run folder `out`; yields statistics every step. `face_model`: the generator's ICT-FaceKit."""
     import torch
 
     from ..corpus.store import Corpus
+    from .precision import cpu_info, decide_bf16
 
     world, rank = _dist()
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
@@ -186,7 +255,7 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
         raise ShapeError(f"the corpus codes have {corpus.code.shape[1]} entries, the model {model_config.expressions}")
     train_rows = corpus.indices("train")
     train_rows, val_rows = split_validation(corpus, train_rows, cfg.val_identities, cfg.seed)
-    if len(train_rows) < cfg.batch:
+    if len(train_rows) < cfg.batch and not cfg.stream:
         raise InputFileError(f"{data}: only {len(train_rows)} training maps, fewer than one batch of {cfg.batch}")
     out = Path(out)
     ckpt_path = out / checkpoint.CHECKPOINT_FILE
@@ -203,6 +272,12 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
                 f"{ckpt_path} was trained with another model configuration: resume with the same "
                 "settings or train into a new folder"
             )
+        before = TrainConfig.from_dict(loaded.train_state.get("train", {})).stream_dict()
+        if before != cfg.stream_dict():
+            raise CheckpointError(
+                f"{ckpt_path} was trained with the data settings {before}, not {cfg.stream_dict()}: resume "
+                "with the same --stream flags or train into a new folder"
+            )
         net.load_state_dict(loaded.model.state_dict())
         opt.load_state_dict(loaded.optimizer_state)
         start = int(loaded.train_state["step"])
@@ -217,20 +292,37 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
         from torch.nn.parallel import DistributedDataParallel
 
         model = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
-    mask = face_mask(corpus, train_rows)
+    mask = face_mask(corpus, train_rows if len(train_rows) else corpus.indices("train"))
     val_rows = np.sort(val_rows)[: cfg.val_maps] if len(val_rows) else np.sort(train_rows)[: cfg.val_maps]
     best = min((h["val_rmse_mm"] for h in history if "val_rmse_mm" in h), default=math.inf)
+    precision = decide_bf16(cfg.bf16, device.type)
+    data_info: dict = {"source": "corpus", "train_maps": int(len(train_rows))}
+    if cfg.stream:
+        source, settings = _stream_batches(corpus, cfg, world, rank, face_model)
+        data_info = {"source": "stream", **dataclasses.asdict(settings)}
+        log.info("training on a stream of generated identities (seed %d)", settings.seed)
+    else:
+        source = CorpusBatches(corpus, train_rows, cfg, world, rank)
+    run_info = {"bf16": precision.to_dict(), "cpu": cpu_info().to_dict(), "data_source": data_info}
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         np.save(out / "face_mask.npy", mask)
         atomic_write_text(
             out / "config.json",
             json.dumps(
-                {"model": model_config.to_dict(), "train": cfg.to_dict(), "data": str(data), "world_size": world},
+                {
+                    "model": model_config.to_dict(),
+                    "train": cfg.to_dict(),
+                    "data": str(data),
+                    "world_size": world,
+                    **run_info,
+                },
                 indent=2,
             ),
         )
     t0 = time.perf_counter()
+    # The maps of the last batches, for the training RMSE beside the validation RMSE (the generalisation gap).
+    recent: deque = deque(maxlen=max(1, math.ceil(cfg.val_maps / cfg.batch)))
 
     def save(at_step: int) -> None:
         _save(
@@ -244,64 +336,69 @@ def train(data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool =
             history,
             world,
             _meta(corpus, data),
+            run_info,
         )
 
     def save_best(at_step: int, val: float) -> None:
         state = {"step": at_step, "val_rmse_mm": val, "samples": at_step * cfg.batch * world, "train": cfg.to_dict()}
-        state["world_size"] = world
-        state["elapsed_s"] = elapsed0 + time.perf_counter() - t0
+        state.update(world_size=world, elapsed_s=elapsed0 + time.perf_counter() - t0, **run_info)
         checkpoint.save(out / checkpoint.BEST_FILE, net, train_state=state, meta=_meta(corpus, data))
+
+    def validation(row: dict) -> None:
+        row["val_rmse_mm"] = validate(model, corpus, val_rows, mask)
+        if recent:
+            row["train_rmse_mm"] = rmse_mm(model, list(recent), mask)
+            row["gap_mm"] = row["val_rmse_mm"] - row["train_rmse_mm"]
 
     net.train()
     step = start
-    for step in range(start, cfg.steps):
-        elapsed = elapsed0 + time.perf_counter() - t0
-        if cfg.minutes and elapsed > cfg.minutes * 60:
-            break
-        rows = train_rows[batch_indices(step, len(train_rows), cfg.batch, world, rank, cfg.seed)]
-        maps = torch.from_numpy(corpus.maps(rows)).float()[:, None].to(device)
-        codes = torch.from_numpy(corpus.code[rows]).float().to(device)
-        ages = torch.from_numpy(normalise_age(corpus.age[rows].astype(np.float32))).to(device)
-        gen = torch.Generator(device="cpu").manual_seed(
-            int(np.random.SeedSequence([cfg.seed, step, rank]).generate_state(1)[0])
-        )
-        if device.type != "cpu":
-            gen = torch.Generator(device=device).manual_seed(int(gen.initial_seed()))
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            loss, stats = losses(model, maps, codes, ages, step, cfg, gen)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        row = {k: float(v) for k, v in stats.items()}
-        row.update(step=step + 1, samples=(step + 1) * cfg.batch * world, elapsed_s=elapsed)
-        done = step + 1
-        if rank == 0 and (done % cfg.val_every == 0 or done == cfg.steps):
-            row["val_rmse_mm"] = validate(model, corpus, val_rows, mask)
+    try:
+        for step in range(start, cfg.steps):
+            elapsed = elapsed0 + time.perf_counter() - t0
+            if cfg.minutes and elapsed > cfg.minutes * 60:
+                break
+            maps_np, codes_np, ages_np = source.batch(step)
+            recent.append((maps_np.astype(np.float16), codes_np, ages_np))
+            maps = torch.from_numpy(maps_np).float()[:, None].to(device)
+            codes = torch.from_numpy(np.asarray(codes_np, np.float32)).to(device)
+            ages = torch.from_numpy(normalise_age(ages_np.astype(np.float32))).to(device)
+            gen = torch.Generator(device="cpu").manual_seed(
+                int(np.random.SeedSequence([cfg.seed, step, rank]).generate_state(1)[0])
+            )
+            if device.type != "cpu":
+                gen = torch.Generator(device=device).manual_seed(int(gen.initial_seed()))
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision.enabled):
+                loss, stats = losses(model, maps, codes, ages, step, cfg, gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            row = {k: float(v) for k, v in stats.items()}
+            row.update(step=step + 1, samples=(step + 1) * cfg.batch * world, elapsed_s=elapsed)
+            row.update(source.stats(step + 1, time.perf_counter() - t0))
+            done = step + 1
+            if rank == 0 and (done % cfg.val_every == 0 or done == cfg.steps):
+                validation(row)
+            if rank == 0:
+                history.append(row)
+            if rank == 0 and row.get("val_rmse_mm", math.inf) < best:
+                best = row["val_rmse_mm"]
+                save_best(done, best)
+            if rank == 0 and (done % cfg.ckpt_every == 0 or done == cfg.steps):
+                save(done)
+            yield row
+        else:
+            return
+        # Stopped by the time budget: checkpoint where we are, with a validation figure.
         if rank == 0:
+            row = {"step": step, "samples": step * cfg.batch * world, "elapsed_s": elapsed0 + time.perf_counter() - t0}
+            row.update(source.stats(step, time.perf_counter() - t0))
+            validation(row)
             history.append(row)
-        if rank == 0 and row.get("val_rmse_mm", math.inf) < best:
-            best = row["val_rmse_mm"]
-            save_best(done, best)
-        if rank == 0 and (done % cfg.ckpt_every == 0 or done == cfg.steps):
-            save(done)
-        yield row
-    else:
-        step = cfg.steps
-        return
-    # Stopped by the time budget: checkpoint where we are, with a validation figure.
-    if rank == 0:
-        val = validate(model, corpus, val_rows, mask)
-        history.append(
-            {
-                "step": step,
-                "val_rmse_mm": val,
-                "samples": step * cfg.batch * world,
-                "elapsed_s": elapsed0 + time.perf_counter() - t0,
-            }
-        )
-        if val < best:
-            save_best(step, val)
-        save(step)
+            if row["val_rmse_mm"] < best:
+                save_best(step, row["val_rmse_mm"])
+            save(step)
+    finally:
+        source.close()
 
 
 def _meta(corpus, data) -> dict:
@@ -314,7 +411,17 @@ def _meta(corpus, data) -> dict:
 
 
 def _save(
-    out: Path, net, opt, model_config, cfg, step: int, elapsed: float, history: list, world: int, meta: dict
+    out: Path,
+    net,
+    opt,
+    model_config,
+    cfg,
+    step: int,
+    elapsed: float,
+    history: list,
+    world: int,
+    meta: dict,
+    run_info: dict,
 ) -> None:
     state = {
         "step": step,
@@ -322,6 +429,7 @@ def _save(
         "samples": step * cfg.batch * world,
         "train": cfg.to_dict(),
         "world_size": world,
+        **run_info,
     }
     checkpoint.save(out / checkpoint.CHECKPOINT_FILE, net, optimizer=opt, train_state=state, meta=meta)
     atomic_write_text(out / "history.json", json.dumps(history))
@@ -352,10 +460,13 @@ def plot_curves(history: list[dict], path: Path) -> None:
     axes[1].axhline(math.log(2), color="grey", ls=":", lw=0.8, label="chance (ln 2)")
     axes[1].set_title("discriminator losses")
     axes[1].legend()
-    val = [(h["step"], h["val_rmse_mm"]) for h in history if "val_rmse_mm" in h]
-    if val:
-        axes[2].plot(*zip(*val, strict=True), marker="o", ms=3)
-    axes[2].set_title("validation RMSE (mm, held-out identities)")
+    for key, label in (("val_rmse_mm", "validation (held-out identities)"), ("train_rmse_mm", "training (last batches)")):
+        pts = [(h["step"], h[key]) for h in history if key in h]
+        if pts:
+            axes[2].plot(*zip(*pts, strict=True), marker="o", ms=3, label=label)
+    axes[2].set_title("RMSE (mm, face mask): the gap")
+    if axes[2].lines:
+        axes[2].legend()
     for ax in axes:
         ax.set_xlabel("step")
     fig.tight_layout()
