@@ -279,6 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stream-window", type=int, default=16, help="identities in training at once (default 16)")
     p.add_argument("--stream-workers", type=int, default=1, help="generator processes (0: in the training process)")
     p.add_argument("--ict-facekit", metavar="PATH", help="face model for --stream's generator (default: search order)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores less the stream's workers)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-every", type=int, default=500, help="validation RMSE every N steps")
     p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps")

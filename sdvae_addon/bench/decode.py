@@ -1,5 +1,7 @@
 """`bench decode`: ms per 256² map at batch 1 for the decoder on torch (float32, bf16 autocast) and onnxruntime,
-its FLOPs, and each path's share of a matrix-multiply peak measured in the same run."""
+its FLOPs, and each path's share of a matrix-multiply peak measured in the same run; the CPU's features and the
+measured bf16 decision (bf16 is timed once only where it is emulated: a decode takes seconds there); and the
+decoder's cost at wider fine stages (the capacity knob `--fine-channels`)."""
 
 from __future__ import annotations
 
@@ -18,6 +20,8 @@ log = logging.getLogger(__name__)
 
 TARGET_MS = 10
 MATMUL_N = 2048
+MATMUL_N_EMULATED = 512  # bf16 matmul size where bf16 is emulated (2048³ would take tens of seconds)
+FINE_CHANNELS = (8, 16, 24)  # decoder widths of the 128² and 256² stages compared (8: the default)
 
 
 def time_path(fn: Callable[[], object], repeat: int, warmup: int = 3) -> float:
@@ -32,20 +36,24 @@ def time_path(fn: Callable[[], object], repeat: int, warmup: int = 3) -> float:
     return statistics.median(times)
 
 
-def _matmul_peaks(repeat: int) -> dict[str, float]:
-    """GFLOP/s of an N×N float32 matmul in torch and numpy, and bfloat16 in torch (AMX/AVX-512 BF16 where present)."""
+def _matmul_peaks(repeat: int, bf16_fast: bool) -> dict[str, float]:
+    """GFLOP/s of an N×N float32 matmul in torch and numpy, and bfloat16 in torch (AMX/AVX-512 BF16 where present;
+    a smaller N, timed once, where bf16 is emulated)."""
     import torch
 
     n, flop = MATMUL_N, 2.0 * MATMUL_N**3
     a, b = torch.randn(n, n), torch.randn(n, n)
-    a16, b16 = a.bfloat16(), b.bfloat16()
     an, bn = a.numpy(), b.numpy()
     reps = max(3, repeat // 2)
-    return {
+    out = {
         "torch_fp32": flop / time_path(lambda: torch.mm(a, b), reps) / 1e6,
         "numpy_fp32": flop / time_path(lambda: an @ bn, reps) / 1e6,
-        "torch_bf16": flop / time_path(lambda: torch.mm(a16, b16), reps) / 1e6,
     }
+    m = n if bf16_fast else MATMUL_N_EMULATED
+    a16, b16 = a[:m, :m].bfloat16(), b[:m, :m].bfloat16()
+    ms = time_path(lambda: torch.mm(a16, b16), reps if bf16_fast else 1, warmup=3 if bf16_fast else 1)
+    out["torch_bf16"] = 2.0 * m**3 / ms / 1e6
+    return out
 
 
 def _decoder_flops(decoder, args) -> int:
@@ -93,10 +101,45 @@ def _entry(ms: float, gflop: float, peak: float, **extra) -> dict:
     return {"median_ms": round(ms, 2), "gflops": round(gflops, 1), "fraction_of_peak": round(gflops / peak, 4), **extra}
 
 
+def _capacity(peak: float, repeat: int, threads: int) -> dict[str, dict]:
+    """Decoder GFLOP and onnxruntime ms at batch 1 for each width of the two finest stages (random weights: the
+    time does not depend on them)."""
+    import torch
+
+    from ..model.net import SDVAE, ModelConfig
+    from ..model.onnx_decode import OrtDecoder, export_onnx
+
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for fine in FINE_CHANNELS:
+            torch.manual_seed(0)
+            cfg = ModelConfig().with_fine_channels(fine)
+            model = SDVAE(cfg).eval()
+            rng = np.random.default_rng(0)
+            z = rng.standard_normal((1, cfg.latent)).astype(np.float32)
+            e = rng.uniform(0, 1, (1, cfg.expressions)).astype(np.float32)
+            a = np.zeros(1, np.float32)
+            gflop = _decoder_flops(model.decoder, tuple(torch.from_numpy(x) for x in (z, e, a))) / 1e9
+            ort = OrtDecoder(export_onnx(model, Path(tmp) / f"fine{fine}.onnx"), threads=threads)
+            ms = time_path(lambda o=ort: o.decode(z, e, a), repeat)
+            key = f"fine_channels={fine}" + (" (default)" if cfg.decoder_widths == ModelConfig().channels else "")
+            out[key] = _entry(
+                ms,
+                gflop,
+                peak,
+                gflop_per_map=round(gflop, 3),
+                decoder_mparams=round(model.parameter_count("decoder") / 1e6, 2),
+                decoder_widths=list(cfg.decoder_widths),
+            )
+            del ort
+    return out
+
+
 def run(repeat: int = 20) -> dict:
     import torch
 
     from ..model.onnx_decode import OrtDecoder, export_onnx
+    from ..model.precision import cpu_info, decide_bf16
 
     threads = os.cpu_count() or 1
     model, which = _model()
@@ -109,14 +152,24 @@ def run(repeat: int = 20) -> dict:
     decoder = model.decoder.float().eval()
     gflop = _decoder_flops(decoder, args) / 1e9
     paths: dict[str, dict] = {}
+    with _torch_threads(threads):
+        bf16 = decide_bf16("auto")
     with _torch_threads(threads), torch.no_grad():
-        peaks = _matmul_peaks(repeat)
+        peaks = _matmul_peaks(repeat, bf16.enabled)
         peak = max(peaks["torch_fp32"], peaks["numpy_fp32"])
         paths["torch_fp32"] = _entry(time_path(lambda: decoder(*args), repeat), gflop, peak)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            ms = time_path(lambda: decoder(*args), repeat)
+            if bf16.enabled:
+                ms = time_path(lambda: decoder(*args), repeat)
+            else:  # emulated: one call after one warm-up says enough
+                ms = time_path(lambda: decoder(*args), 1, warmup=1)
         paths["torch_bf16"] = _entry(
-            ms, gflop, peak, fraction_of_bf16_peak=round(gflop / (ms / 1000.0) / peaks["torch_bf16"], 4)
+            ms,
+            gflop,
+            peak,
+            fraction_of_bf16_peak=round(gflop / (ms / 1000.0) / peaks["torch_bf16"], 4),
+            used_by_auto=bf16.enabled,
+            **({} if bf16.enabled else {"note": "bf16 is emulated or slower here: timed once; auto uses fp32"}),
         )
     sweep = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -137,16 +190,24 @@ def run(repeat: int = 20) -> dict:
         del ort, dec
     best = min(sweep, key=sweep.get)
     paths["onnxruntime_best"] = _entry(sweep[best], gflop, peak, options=best)
+    ort_ms = paths["onnxruntime"]["median_ms"]
     return {
         "checkpoint": which,
         "size": cfg.size,
         "latent": cfg.latent,
         "batch": 1,
+        "cpu": cpu_info().to_dict(),
+        "bf16_auto": bf16.to_dict(),
         "gflop_per_map": round(gflop, 3),
         "matmul_peak_gflops": round(peak, 1),
-        "matmul_gflops": {k: round(v, 1) for k, v in peaks.items()} | {"n": MATMUL_N},
+        "matmul_gflops": {k: round(v, 1) for k, v in peaks.items()}
+        | {"n": MATMUL_N, "n_bf16": MATMUL_N if bf16.enabled else MATMUL_N_EMULATED},
         "paths": paths,
         "onnxruntime_options_ms": sweep,
+        "decoder_capacity_onnxruntime": _capacity(peak, repeat, threads),
         "threads": threads,
         "target_ms": TARGET_MS,
+        # The target as a share of this run's peak: on a slower CPU, 10 ms may be out of reach at the same share.
+        "target_fraction_of_peak": round(gflop / (TARGET_MS / 1000.0) / peak, 4),
+        "meets_target": ort_ms <= TARGET_MS,
     }

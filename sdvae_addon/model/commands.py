@@ -33,6 +33,7 @@ def cmd_train(args) -> int:
         stream_reuse=args.stream_reuse,
         stream_window=args.stream_window,
         stream_workers=args.stream_workers,
+        threads=args.threads,
     )
     import torch
     from tqdm import tqdm
@@ -49,14 +50,15 @@ def cmd_train(args) -> int:
             file=sys.stderr,
         )
     bar = tqdm(total=args.steps, desc="train", unit="step", disable=None or int(os.environ.get("RANK", "0")) != 0)
-    last = None
+    last, post = None, {}  # validation figures stay shown until the next validation
     for row in train(args.data, args.out, mcfg, tcfg, resume=args.resume, face_model=args.ict_facekit):
         if bar.n == 0 and row["step"] > 1:
             bar.update(row["step"] - 1)
         bar.update(1)
-        post = {"rec": f"{row['rec']:.3f}"}
+        post["rec"] = f"{row['rec']:.3f}"
         if "stream_identities" in row:
-            post["ids"] = f"{row['stream_identities']}x{row['stream_uses_per_map']:.1f}"
+            post["identities"] = row["stream_identities"]
+            post["uses"] = f"{row['stream_uses_per_map']:.1f}"
             post["wait_s"] = f"{row['stream_wait_s']:.0f}"
         for key in ("train_rmse_mm", "val_rmse_mm"):
             if key in row:

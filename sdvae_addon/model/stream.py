@@ -29,6 +29,7 @@ from ..errors import InputFileError, ShapeError
 log = logging.getLogger(__name__)
 
 DEFAULT_SEED_OFFSET = 1000  # the stream seed when none is given: 1000 + the corpus seed
+_IN_PROCESS: dict = {}  # the generator set up in this process (workers=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,8 +163,9 @@ class IdentityStream:
             self._pool = mp.get_context("spawn").Pool(
                 workers, synth._init_worker, (settings.face_model, settings.size)
             )
-        else:
-            synth._init_worker(settings.face_model, settings.size)
+        elif _IN_PROCESS.get("init") != (settings.face_model, settings.size):
+            synth._init_worker(settings.face_model, settings.size)  # loads the face model: once per process
+            _IN_PROCESS["init"] = (settings.face_model, settings.size)
 
     def request(self, indices) -> None:
         """Start generating these identities (no-op for those held or under way)."""

@@ -62,6 +62,9 @@ class TrainConfig:
     stream_reuse: int = 4  # uses of each generated map before its identity leaves
     stream_window: int = 16  # identities in training at once
     stream_workers: int = 1  # generator processes (0: generate in the training process)
+    # torch threads (0: torch's default, less the stream's workers). On a loaded machine fewer threads than cores
+    # run far faster (measured here with other jobs running: 0.19 s a step on 1 thread, 1.1 s on 2).
+    threads: int = 0
 
     def __post_init__(self):
         from .precision import normalise_setting
@@ -295,6 +298,8 @@ def train(
     mask = face_mask(corpus, train_rows if len(train_rows) else corpus.indices("train"))
     val_rows = np.sort(val_rows)[: cfg.val_maps] if len(val_rows) else np.sort(train_rows)[: cfg.val_maps]
     best = min((h["val_rmse_mm"] for h in history if "val_rmse_mm" in h), default=math.inf)
+    threads_before = torch.get_num_threads()
+    threads = cfg.threads or max(1, threads_before - (cfg.stream_workers if cfg.stream else 0))
     precision = decide_bf16(cfg.bf16, device.type)
     data_info: dict = {"source": "corpus", "train_maps": int(len(train_rows))}
     if cfg.stream:
@@ -303,7 +308,7 @@ def train(
         log.info("training on a stream of generated identities (seed %d)", settings.seed)
     else:
         source = CorpusBatches(corpus, train_rows, cfg, world, rank)
-    run_info = {"bf16": precision.to_dict(), "cpu": cpu_info().to_dict(), "data_source": data_info}
+    run_info = {"bf16": precision.to_dict(), "cpu": cpu_info().to_dict(), "data_source": data_info, "threads": threads}
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         np.save(out / "face_mask.npy", mask)
@@ -352,6 +357,7 @@ def train(
 
     net.train()
     step = start
+    torch.set_num_threads(threads)
     try:
         for step in range(start, cfg.steps):
             elapsed = elapsed0 + time.perf_counter() - t0
@@ -390,15 +396,17 @@ def train(
             return
         # Stopped by the time budget: checkpoint where we are, with a validation figure.
         if rank == 0:
-            row = {"step": step, "samples": step * cfg.batch * world, "elapsed_s": elapsed0 + time.perf_counter() - t0}
-            row.update(source.stats(step, time.perf_counter() - t0))
-            validation(row)
-            history.append(row)
-            if row["val_rmse_mm"] < best:
-                save_best(step, row["val_rmse_mm"])
+            if not (history and history[-1]["step"] == step and "val_rmse_mm" in history[-1]):
+                row = {"step": step, "samples": step * cfg.batch * world}
+                row.update(elapsed_s=elapsed0 + time.perf_counter() - t0, **source.stats(step, time.perf_counter() - t0))
+                validation(row)
+                history.append(row)
+                if row["val_rmse_mm"] < best:
+                    save_best(step, row["val_rmse_mm"])
             save(step)
     finally:
         source.close()
+        torch.set_num_threads(threads_before)
 
 
 def _meta(corpus, data) -> dict:
