@@ -273,7 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="train on identities generated without end (the corpus' generator settings); --data still validates",
     )
     p.add_argument(
-        "--stream-seed", type=int, help="generator seed of the stream (default: 1000 + the corpus seed; never a corpus seed)"
+        "--stream-seed",
+        type=int,
+        help="generator seed of the stream (default: 1000 + the corpus seed; never a corpus seed)",
     )
     p.add_argument("--stream-reuse", type=int, default=4, help="uses of each generated map (default 4)")
     p.add_argument("--stream-window", type=int, default=16, help="identities in training at once (default 16)")

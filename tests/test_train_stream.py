@@ -172,7 +172,8 @@ def test_bf16_auto_follows_the_probe(monkeypatch, corpus_path, tmp_path):
     list(train(corpus_path, tmp_path / "run", TINY, cfg))
     written = json.loads((tmp_path / "run" / "config.json").read_text())
     assert written["bf16"]["setting"] == "auto" and written["bf16"]["enabled"] is False
-    assert written["cpu"]["torch_capability"] and checkpoint.load(tmp_path / "run").train_state["bf16"]["enabled"] is False
+    assert written["cpu"]["torch_capability"]
+    assert checkpoint.load(tmp_path / "run").train_state["bf16"]["enabled"] is False
 
 
 def test_parse_cpuinfo():

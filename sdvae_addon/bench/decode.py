@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 TARGET_MS = 10
 MATMUL_N = 2048
 MATMUL_N_EMULATED = 512  # bf16 matmul size where bf16 is emulated (2048³ would take tens of seconds)
-FINE_CHANNELS = (8, 16, 24)  # decoder widths of the 128² and 256² stages compared (8: the default)
+FINE_CHANNELS = (None, 16, 24)  # decoder widths of the 128² and 256² stages compared (None: the default 16, 8)
 
 
 def time_path(fn: Callable[[], object], repeat: int, warmup: int = 3) -> float:
@@ -101,9 +101,9 @@ def _entry(ms: float, gflop: float, peak: float, **extra) -> dict:
     return {"median_ms": round(ms, 2), "gflops": round(gflops, 1), "fraction_of_peak": round(gflops / peak, 4), **extra}
 
 
-def _capacity(peak: float, repeat: int, threads: int) -> dict[str, dict]:
-    """Decoder GFLOP and onnxruntime ms at batch 1 for each width of the two finest stages (random weights: the
-    time does not depend on them)."""
+def _capacity(peak: float, repeat: int, threads: int, spinning: bool) -> dict[str, dict]:
+    """Decoder GFLOP and onnxruntime ms at batch 1 for each width of the two finest stages, with the session options
+    that decoded fastest (random weights: the time does not depend on them)."""
     import torch
 
     from ..model.net import SDVAE, ModelConfig
@@ -113,16 +113,18 @@ def _capacity(peak: float, repeat: int, threads: int) -> dict[str, dict]:
     with tempfile.TemporaryDirectory() as tmp:
         for fine in FINE_CHANNELS:
             torch.manual_seed(0)
-            cfg = ModelConfig().with_fine_channels(fine)
+            cfg = ModelConfig() if fine is None else ModelConfig().with_fine_channels(fine)
             model = SDVAE(cfg).eval()
             rng = np.random.default_rng(0)
             z = rng.standard_normal((1, cfg.latent)).astype(np.float32)
             e = rng.uniform(0, 1, (1, cfg.expressions)).astype(np.float32)
             a = np.zeros(1, np.float32)
             gflop = _decoder_flops(model.decoder, tuple(torch.from_numpy(x) for x in (z, e, a))) / 1e9
-            ort = OrtDecoder(export_onnx(model, Path(tmp) / f"fine{fine}.onnx"), threads=threads)
-            ms = time_path(lambda o=ort: o.decode(z, e, a), repeat)
-            key = f"fine_channels={fine}" + (" (default)" if cfg.decoder_widths == ModelConfig().channels else "")
+            ort = OrtDecoder(
+                export_onnx(model, Path(tmp) / f"fine{fine}.onnx"), threads=threads, allow_spinning=spinning
+            )
+            ms = time_path(lambda o=ort, z=z, e=e, a=a: o.decode(z, e, a), max(repeat, 10))
+            key = "default" if fine is None else f"fine_channels={fine}"
             out[key] = _entry(
                 ms,
                 gflop,
@@ -133,6 +135,10 @@ def _capacity(peak: float, repeat: int, threads: int) -> dict[str, dict]:
             )
             del ort
     return out
+
+
+def _key(threads: int, spinning: bool) -> str:
+    return f"threads={threads},spinning={int(spinning)}"
 
 
 def run(repeat: int = 20) -> dict:
@@ -184,12 +190,11 @@ def run(repeat: int = 20) -> dict:
         for n in sorted({1, 2, threads}):
             for spin in (True, False):
                 dec = OrtDecoder(onnx_path, threads=n, allow_spinning=spin)
-                sweep[f"threads={n},spinning={int(spin)}"] = round(
-                    time_path(lambda d=dec: d.decode(z, e, a), repeat), 2
-                )
+                sweep[_key(n, spin)] = round(time_path(lambda d=dec: d.decode(z, e, a), repeat), 2)
         del ort, dec
     best = min(sweep, key=sweep.get)
     paths["onnxruntime_best"] = _entry(sweep[best], gflop, peak, options=best)
+    best_options = next((n, bool(spin)) for n in sorted({1, 2, threads}) for spin in (1, 0) if best == _key(n, spin))
     ort_ms = paths["onnxruntime"]["median_ms"]
     return {
         "checkpoint": which,
@@ -204,7 +209,7 @@ def run(repeat: int = 20) -> dict:
         | {"n": MATMUL_N, "n_bf16": MATMUL_N if bf16.enabled else MATMUL_N_EMULATED},
         "paths": paths,
         "onnxruntime_options_ms": sweep,
-        "decoder_capacity_onnxruntime": _capacity(peak, repeat, threads),
+        "decoder_capacity_onnxruntime": _capacity(peak, repeat, *best_options),
         "threads": threads,
         "target_ms": TARGET_MS,
         # The target as a share of this run's peak: on a slower CPU, 10 ms may be out of reach at the same share.

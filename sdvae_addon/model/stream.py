@@ -160,9 +160,7 @@ class IdentityStream:
         self.generate_s = 0.0  # worker time spent generating
         if workers > 0:
             # spawn: the workers never inherit torch's thread pools (forking after torch has run is unsafe).
-            self._pool = mp.get_context("spawn").Pool(
-                workers, synth._init_worker, (settings.face_model, settings.size)
-            )
+            self._pool = mp.get_context("spawn").Pool(workers, synth._init_worker, (settings.face_model, settings.size))
         elif _IN_PROCESS.get("init") != (settings.face_model, settings.size):
             synth._init_worker(settings.face_model, settings.size)  # loads the face model: once per process
             _IN_PROCESS["init"] = (settings.face_model, settings.size)

@@ -6,8 +6,9 @@ pairs.
 order, the reparameterisation noise and the permutation. So a run resumed from its last checkpoint continues at the
 same step with the same result. The batches come from the corpus' training split or, with `stream`, from identities
 generated without end (stream.py: also a function of the step); the corpus' held-out identities validate either.
-bf16 autocast is decided by a measured probe (precision.py) unless forced. Runs unchanged under `torchrun --nproc-per-node N` (DistributedDataParallel: gloo
-on CPU, NCCL with CUDA); rank 0 writes checkpoints, curves and the history.
+bf16 autocast is decided by a measured probe (precision.py) unless forced. Runs unchanged under
+`torchrun --nproc-per-node N` (DistributedDataParallel: gloo on CPU, NCCL with CUDA); rank 0 writes checkpoints,
+curves and the history.
 """
 
 from __future__ import annotations
@@ -189,7 +190,8 @@ def rmse_mm(model, batches, mask: np.ndarray) -> float:
         for maps, codes, ages in batches:
             x = torch.from_numpy(np.asarray(maps, np.float32))[:, None]
             mu, _ = net.encode(x)
-            y = net.decode(mu, torch.from_numpy(codes).float(), torch.from_numpy(normalise_age(ages.astype(np.float32))))
+            age_norm = torch.from_numpy(normalise_age(np.asarray(ages, np.float32)))
+            y = net.decode(mu, torch.from_numpy(np.asarray(codes, np.float32)), age_norm)
             err += float(((y - x)[:, 0][:, m] ** 2).sum())
             count += int(m.sum()) * len(x)
     net.train()
@@ -397,8 +399,9 @@ def train(
         # Stopped by the time budget: checkpoint where we are, with a validation figure.
         if rank == 0:
             if not (history and history[-1]["step"] == step and "val_rmse_mm" in history[-1]):
-                row = {"step": step, "samples": step * cfg.batch * world}
-                row.update(elapsed_s=elapsed0 + time.perf_counter() - t0, **source.stats(step, time.perf_counter() - t0))
+                now = time.perf_counter() - t0
+                row = {"step": step, "samples": step * cfg.batch * world, "elapsed_s": elapsed0 + now}
+                row.update(source.stats(step, now))
                 validation(row)
                 history.append(row)
                 if row["val_rmse_mm"] < best:
@@ -468,7 +471,8 @@ def plot_curves(history: list[dict], path: Path) -> None:
     axes[1].axhline(math.log(2), color="grey", ls=":", lw=0.8, label="chance (ln 2)")
     axes[1].set_title("discriminator losses")
     axes[1].legend()
-    for key, label in (("val_rmse_mm", "validation (held-out identities)"), ("train_rmse_mm", "training (last batches)")):
+    curves = (("val_rmse_mm", "validation (held-out identities)"), ("train_rmse_mm", "training (last batches)"))
+    for key, label in curves:
         pts = [(h["step"], h[key]) for h in history if key in h]
         if pts:
             axes[2].plot(*zip(*pts, strict=True), marker="o", ms=3, label=label)
