@@ -12,18 +12,28 @@ def cmd_train(args) -> int:
     from ..model.net import ModelConfig
     from ..model.train import TrainConfig, train
 
-    mcfg = ModelConfig(size=args.size, latent=args.latent)
+    mcfg = ModelConfig(size=args.size, latent=args.latent, decoder_channels=args.decoder_channels)
+    if args.fine_channels is not None:
+        mcfg = mcfg.with_fine_channels(args.fine_channels)
     tcfg = TrainConfig(
         steps=args.steps,
         minutes=args.minutes,
         batch=args.batch,
         lr=args.lr,
+        kl_weight=args.kl_weight,
+        lambda_max=args.lambda_max,
         disentangle=args.disentangle,
         bf16=args.bf16,
         seed=args.seed,
         val_every=args.val_every,
         ckpt_every=args.ckpt_every,
         anneal_steps=args.anneal_steps,
+        stream=args.stream,
+        stream_seed=args.stream_seed,
+        stream_reuse=args.stream_reuse,
+        stream_window=args.stream_window,
+        stream_workers=args.stream_workers,
+        threads=args.threads,
     )
     _check_corpus(args.data)  # before the progress bar: a missing corpus is one line, not a bar and a traceback
     import torch
@@ -41,14 +51,19 @@ def cmd_train(args) -> int:
             file=sys.stderr,
         )
     bar = tqdm(total=args.steps, desc="train", unit="step", disable=None or int(os.environ.get("RANK", "0")) != 0)
-    last = None
-    for row in train(args.data, args.out, mcfg, tcfg, resume=args.resume):
+    last, post = None, {}  # validation figures stay shown until the next validation
+    for row in train(args.data, args.out, mcfg, tcfg, resume=args.resume, face_model=args.ict_facekit):
         if bar.n == 0 and row["step"] > 1:
             bar.update(row["step"] - 1)
         bar.update(1)
-        post = {"rec": f"{row['rec']:.3f}"}
-        if "val_rmse_mm" in row:
-            post["val_rmse_mm"] = f"{row['val_rmse_mm']:.4f}"
+        post["rec"] = f"{row['rec']:.3f}"
+        if "stream_identities" in row:
+            post["identities"] = row["stream_identities"]
+            post["uses"] = f"{row['stream_uses_per_map']:.1f}"
+            post["wait_s"] = f"{row['stream_wait_s']:.0f}"
+        for key in ("train_rmse_mm", "val_rmse_mm"):
+            if key in row:
+                post[key] = f"{row[key]:.4f}"
         bar.set_postfix(post)
         last = row
     bar.close()
