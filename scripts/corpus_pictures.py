@@ -2,7 +2,9 @@
 
     python scripts/corpus_pictures.py --out docs/images [--zip dist/sdvae-<version>.zip] [--no-render]
 
-Maps are shown as grey (−0.3 mm black, +0.3 mm white), the forehead up, cropped to the face.
+Maps are shown as grey (−0.15 mm black, +0.15 mm white), the forehead up, cropped to the face. The contact sheet
+shows each expression as the corpus records it (one capture each: re-recorded fine texture and scanner noise); the
+age sweep shows the expected maps (no capture noise), so the change with age is what differs.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ CROP_UV = (0.12, 0.2, 0.88, 0.97)  # u0, v0, u1, v1: the face, brows to chin
 GAP = 4  # white texels between tiles
 
 
-def to_image(map_mm: np.ndarray, px: int, scale_mm: float = 0.3) -> Image.Image:
+def to_image(map_mm: np.ndarray, px: int, scale_mm: float = 0.15) -> Image.Image:
     h, w = map_mm.shape
     u0, v0, u1, v1 = CROP_UV
     crop = map_mm[int(v0 * h) : int(v1 * h), int(u0 * w) : int(u1 * w)][::-1]  # forehead up
@@ -31,7 +33,7 @@ def to_image(map_mm: np.ndarray, px: int, scale_mm: float = 0.3) -> Image.Image:
 
 
 def contact_sheet(gen, table, names, identities, seed, px=96) -> Image.Image:
-    tiles = [[to_image(gen.render(ident, code), px) for code in table] for ident in identities]
+    tiles = [[to_image(gen.render(ident, code, capture=e), px) for e, code in enumerate(table)] for ident in identities]
     th, gap = tiles[0][0].height, GAP
     left, top = 56, 30
     sheet = Image.new("L", (left + (px + gap) * len(table), top + (th + gap) * len(identities)), 255)

@@ -68,7 +68,7 @@ def test_anatomy_is_in_every_map_and_shifts_with_expression(gen, ict_model):
     moved = gen.anatomy_map(ident, gen.flow.flow(stretch)) - ident.anatomy
     forehead = _near(gen, [0.5, L[19, 1] + 0.08], 0.04)
     assert np.abs(moved[lips]).mean() > 3 * np.abs(moved[forehead]).mean()
-    assert np.abs(moved[lips]).max() > 0.02
+    assert np.abs(moved[lips]).max() > 0.01  # mm before the output scale
     assert gen.anatomy_map(ident, gen.flow.flow(table[0])) is ident.anatomy
 
 

@@ -32,7 +32,7 @@ class LinearGen:
             index=index, age=float(np.float32(rng.uniform(16, 68))), base=rng.normal(size=(SIZE, SIZE)) * 0.05
         )
 
-    def render(self, person, code, age=None):
+    def render(self, person, code, age=None, capture=None):
         age = person.age if age is None else age
         return (person.base + np.tensordot(code, self.W, axes=1) + age * self.v).astype(np.float32)
 

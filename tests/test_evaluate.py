@@ -66,11 +66,14 @@ def test_eval_report(ict_model, tmp_path):
     )
     assert set(r["noise_rmse_mm"]["mean map"].values()) == {r["rmse_test_mm"]["mean map"]["8"]}
     assert r["age"]["with"]["zero_rmse_mm"] > 0 and r["age"]["with"]["mean_map_rmse_mm"] > 0
-    # Editing: the generator's own maps as sources (they equal the corpus' within float16), residual edits exact
-    # at the source state, unchanged = the true change.
+    # Editing: the corpus' neutral capture is the source (it equals the generator's render of that capture within
+    # float16); the residual edit at the source state is the source itself, so it scores exactly as unchanged
+    # against the expected map (the capture's noise), and unchanged = the true change.
     e = r["edits"]
     assert e["identities"] == 1 and e["source"]["corpus"] == 1
-    assert e["per_expression_rmse_mm"]["neutral"]["residual"] < 1e-3
+    neutral = e["per_expression_rmse_mm"]["neutral"]
+    assert neutral["residual"] == pytest.approx(neutral["unchanged"], rel=1e-4, abs=1e-6)
+    assert 0.003 < neutral["unchanged"] < 0.05  # the capture's own noise: a capture is not the expected map
     for k in e["kinds"].values():
         assert k["methods"]["unchanged"]["rmse_mm"] == pytest.approx(k["rms_true_change_mm"], rel=1e-6)
     assert r["disentangle"]["with"]["normalised"] is None  # one test identity: no spread across identities

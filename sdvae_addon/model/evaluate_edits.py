@@ -1,10 +1,11 @@
 """`eval`'s editing scores, against the synthetic generator's ground truth, and the scores that keep a weak model
 from looking good (normalised disentanglement, the cost of another identity's code).
 
-Editing (`edit_scores`): for each test identity, its neutral map x (the corpus map where it equals the generator's
-render within `SOURCE_TOLERANCE_MM` RMS, else the render; the report says which) is encoded (z) and moved to each
-of the 20 expressions at its own age, and at its age ± `AGE_STEP_YEARS` (clipped to `EDIT_AGES`) at neutral; each
-prediction is compared with the generator's render of that identity at that state. Predictors:
+Editing (`edit_scores`): for each test identity, its neutral map x as captured (the corpus map where it equals the
+generator's render of that capture within `SOURCE_TOLERANCE_MM` RMS, else that render; the report says which) is
+encoded (z) and moved to each of the 20 expressions at its own age, and at its age ± `AGE_STEP_YEARS` (clipped to
+`EDIT_AGES`) at neutral; each prediction is compared with the generator's expected map of that identity at that
+state (no capture noise: what an edit should produce). Predictors:
 - unchanged: x; zero: 0; mean map: the mean of every training map;
 - mean delta: x + the training identities' mean of map[expression] − map[neutral], or x + Δage · the per-texel
   least-squares slope of the training identities' neutral maps on age;
@@ -260,7 +261,9 @@ def edit_scores(
         codes = corpus.code[rows].astype(np.float32)  # (X, E), row e = expression e
         age = float(corpus.age[rows[neutral]])
         person = gen.identity(seed, int(ident))
-        rendered = gen.render(person, codes[neutral], age)
+        # The source is the map as captured (corpus v3: one capture per expression, the neutral one not
+        # misregistered); the truth at a target is the generator's expected map (no capture noise).
+        rendered = gen.render(person, codes[neutral], age, capture=neutral)
         stored = corpus.map(int(rows[neutral]))
         diff = _rmse(stored, rendered, mask)
         source_rms.append(diff)
