@@ -42,11 +42,11 @@ demo: $(ZIP) facemodel
 corpus: $(STAMP) facemodel
 	$(PY) -m sdvae_addon synth --out $(CORPUS) --identities 400 --seed 0
 
-# The default checkpoint's recipe: 55 minutes of training on a 2-core CPU (fp32 where bf16 is emulated: --bf16 auto)
+# The default checkpoint's recipe: 50 minutes of training on a 2-core CPU (fp32 where bf16 is emulated: --bf16 auto)
 # on a stream of generated identities that never repeats a person, the prior, the shipped export
 # (--force: this target replaces the tracked sdvae_addon/checkpoints/default.safetensors on purpose).
 default-checkpoint: $(STAMP)
-	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --minutes 55 --stream --lr 3e-4
+	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --minutes 50 --stream --lr 3e-4
 	$(PY) -m sdvae_addon prior --run $(RUN) --data $(CORPUS)
 	$(PY) -m sdvae_addon export --run $(RUN) --name default --force
 
