@@ -44,7 +44,8 @@ corpus: $(STAMP) facemodel
 
 # The default checkpoint's recipe: 50 minutes of training on a 2-core CPU (fp32 where bf16 is emulated: --bf16 auto)
 # on a stream of generated identities that never repeats a person, the prior, the shipped export
-# (--force: this target replaces the tracked sdvae_addon/checkpoints/default.safetensors on purpose).
+# (--force: this target replaces the tracked sdvae_addon/checkpoints/default.safetensors on purpose). Its first run
+# on corpus v3 stayed at the mean map (README), so the shipped default is still the corpus v2 checkpoint.
 default-checkpoint: $(STAMP)
 	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --minutes 50 --stream --lr 3e-4
 	$(PY) -m sdvae_addon prior --run $(RUN) --data $(CORPUS)

@@ -69,16 +69,20 @@ def test_eval_report(ict_model, tmp_path):
     # Editing: the corpus' neutral capture is the source (it equals the generator's render of that capture within
     # float16); the residual edit at the source state is the source itself, so it scores exactly as unchanged
     # against the expected map (the capture's noise), and unchanged = the true change.
-    e = r["edits"]
-    assert e["identities"] == 1 and e["source"]["corpus"] == 1
-    neutral = e["per_expression_rmse_mm"]["neutral"]
+    c = r["edits_from_capture"]
+    assert c["identities"] == 1 and c["source"]["corpus"] == 1 and c["source_kind"] == "capture"
+    neutral = c["per_expression_rmse_mm"]["neutral"]
     assert neutral["residual"] == pytest.approx(neutral["unchanged"], rel=1e-4, abs=1e-6)
     assert 0.003 < neutral["unchanged"] < 0.05  # the capture's own noise: a capture is not the expected map
+    # From the expected map, the residual edit at the source state is the truth itself.
+    e = r["edits"]
+    assert e["source_kind"] == "expected" and e["per_expression_rmse_mm"]["neutral"]["residual"] < 1e-5
     for k in e["kinds"].values():
         assert k["methods"]["unchanged"]["rmse_mm"] == pytest.approx(k["rms_true_change_mm"], rel=1e-6)
     assert r["disentangle"]["with"]["normalised"] is None  # one test identity: no spread across identities
     assert not r["disentangle"]["with"]["decoder_ignores_identity"]
-    assert "## Editing (1 test identities" in (tmp_path / "report" / "eval.md").read_text()
+    md = (tmp_path / "report" / "eval.md").read_text()
+    assert "## Editing from the expected map (1 test identities" in md and "## Editing from the capture (1" in md
     assert set(r["rmse_test_mm"]["pca"]) == {"4", "8"} == set(r["rmse_test_mm"]["sdvae"])
     assert set(r["noise_rmse_mm"]) == {"sdvae", "pca", "bilinear", "zero", "mean map"}
     assert len(r["noise_rmse_mm"]["pca"]) == 3

@@ -262,9 +262,12 @@ def evaluate(
     else:
         report["disentangle"] = {"with": disentanglement(main.model, corpus, test_ids, mask)}
         report["budget"]["sdvae"] = _budget(main)
-    report["edits"] = (
-        None if gen is None else edits.edit_scores(edits.NetCodec(main.model), corpus, mask, gen, baselines, test_ids)
-    )
+    # The edit alone (from the expected map), and a raw capture's situation (its noise kept by the edit).
+    codec = edits.NetCodec(main.model)
+    for key, kind in (("edits", "expected"), ("edits_from_capture", "capture")):
+        report[key] = (
+            None if gen is None else edits.edit_scores(codec, corpus, mask, gen, baselines, test_ids, source_kind=kind)
+        )
     report["budget"]["eval_s"] = round(time.perf_counter() - t0, 1)
     atomic_write_text(out_dir / "eval.json", json.dumps(report, indent=2))
     atomic_write_text(out_dir / "eval.md", markdown(report))
@@ -343,6 +346,8 @@ def markdown(r: dict) -> str:
     section = edits_markdown(r.get("edits"), r.get("disentangle"))
     if section:
         lines += ["", section.rstrip("\n")]
+    if r.get("edits_from_capture"):
+        lines += ["", edits_markdown(r["edits_from_capture"]).rstrip("\n")]
     lines += ["", "Budget: " + "; ".join(f"{k}: {v}" for k, v in r["budget"].items())]
     return "\n".join(lines).lstrip("\n") + "\n"
 

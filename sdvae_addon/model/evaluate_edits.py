@@ -34,7 +34,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..errors import InputFileError
+from ..errors import InputFileError, ShapeError
 from ..runtime import residual_edit
 
 log = logging.getLogger(__name__)
@@ -241,9 +241,14 @@ def edit_scores(
     age_range=EDIT_AGES,
     band_texels=BAND_TEXELS,
     source_tolerance_mm: float = SOURCE_TOLERANCE_MM,
+    source_kind: str = "capture",
 ) -> dict:
     """Editing scores of `codec` on the test identities (see the module docstring); `gen` is the corpus'
-    DetailGenerator (the corpus manifest's seed makes its identities)."""
+    DetailGenerator (the corpus manifest's seed makes its identities). `source_kind` "capture": the source is the
+    neutral map as captured (a raw scan's situation: its capture noise counts against every edit that keeps it);
+    "expected": the generator's expected neutral map (the edit alone: unchanged scores exactly the true change)."""
+    if source_kind not in ("capture", "expected"):
+        raise ShapeError(f"source_kind must be 'capture' or 'expected', got {source_kind!r}")
     seed = int(corpus.meta["seed"])
     test_ids = np.unique(corpus.identity[corpus.indices("test")]) if test_ids is None else np.asarray(test_ids)
     mask = np.asarray(mask, bool)
@@ -270,6 +275,8 @@ def edit_scores(
         use_corpus = diff <= source_tolerance_mm
         x = stored if use_corpus else rendered
         sources_from["corpus" if use_corpus else "render"] += 1
+        if source_kind == "expected":
+            x = gen.render(person, codes[neutral], age)
         z = codec.encode(x[None])[0]
         older = float(np.clip(age + step_years, *age_range))
         younger = float(np.clip(age - step_years, *age_range))
@@ -326,6 +333,7 @@ def edit_scores(
     t = max(swap["texels"], 1)
     return {
         "identities": len(test_ids),
+        "source_kind": source_kind,
         "age_step_years": step_years,
         "target_ages_clipped_to": list(age_range),
         "band_texels": list(band_texels),
@@ -408,13 +416,27 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
     if edits:
         src, per = edits["source"], edits["per_expression_rmse_mm"]
         lo, hi = edits["target_ages_clipped_to"]
+        if edits.get("source_kind") == "expected":
+            head = (
+                f"## Editing from the expected map ({edits['identities']} test identities, against the generator's "
+                "expected maps)",
+                "Source: each identity's expected neutral map (no capture noise: the edit alone is measured, and "
+                "leaving the map unchanged scores exactly the true change). Encoded, then moved to the ",
+            )
+        else:
+            head = (
+                f"## Editing from the capture ({edits['identities']} test identities, against the generator's "
+                "expected maps)",
+                f"Source: each identity's neutral map as captured, from the corpus for {src['corpus']} identities "
+                f"(equal to the generator's render of that capture within {src['tolerance_mm']:g} mm RMS; largest "
+                f"difference {src['corpus_vs_render_rms_mm_max']:.2g} mm), rendered for {src['render']}; its capture "
+                "noise counts against every edit that keeps it. Encoded, then moved to the ",
+            )
         lines += [
-            f"## Editing ({edits['identities']} test identities, against the generator's truth)",
+            head[0],
             "",
-            f"Source: each identity's neutral map, from the corpus for {src['corpus']} identities (equal to the "
-            f"generator's render within {src['tolerance_mm']:g} mm RMS; largest difference "
-            f"{src['corpus_vs_render_rms_mm_max']:.2g} mm), rendered for {src['render']}. Encoded, then moved to the "
-            f"{len(per) - 1} other expressions at its age, and to its age ± {edits['age_step_years']:g} years "
+            head[1] + f"{len(per) - 1} other expressions at its age, and to its age ± {edits['age_step_years']:g} "
+            "years "
             f"(clipped to {lo:g}–{hi:g}) at neutral. Reconstruction of the neutral map itself (direct): "
             f"{edits['reconstruction_rmse_mm']:.4f} mm. Band: wavelengths {edits['band_texels'][0]:g}–"
             f"{edits['band_texels'][1]:g} texels. Captured = Σ⟨Δp, Δt⟩ / Σ‖Δt‖² (share of the true change reproduced); "
