@@ -184,8 +184,8 @@ class SDVAE_PG_object(bpy.types.PropertyGroup):
         name="Source Age",
         description="Age in years of the person in the source map",
         default=30.0,
-        min=0.0,
-        max=110.0,
+        min=AGE_LIMITS_YEARS[0],
+        max=AGE_LIMITS_YEARS[1],
         update=_update_detail,
     )
 

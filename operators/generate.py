@@ -7,6 +7,7 @@ import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..sdvae_addon.errors import SdvaeError
+from ..sdvae_addon.model import AGE_LIMITS_YEARS
 
 
 def face_poll(cls, context, need_identity: bool = False) -> bool:
@@ -47,8 +48,8 @@ class SDVAE_OT_generate(bpy.types.Operator):
     map_age: FloatProperty(
         name="Map Age",
         default=0.0,
-        min=0.0,
-        max=110.0,
+        min=AGE_LIMITS_YEARS[0],
+        max=AGE_LIMITS_YEARS[1],
         description="Age in years of the person in the map file (0: the face's age); residual edits start there",
     )
     map_expression: StringProperty(
