@@ -450,7 +450,8 @@ def _performance(
 ) -> Performance:
     order = np.argsort(times_s, kind="stable")
     times_s = times_s[order]
-    values32 = values[order].astype(np.float32)
+    with np.errstate(over="ignore"):  # a value beyond float32 becomes inf: refused just below, by name
+        values32 = values[order].astype(np.float32)
     if not np.isfinite(values32).all():
         k, c = np.argwhere(~np.isfinite(values32))[0]
         raise InputFileError(f"{path}: a value of {names[c]!r} ({values[order][k, c]}) does not fit in float32")
