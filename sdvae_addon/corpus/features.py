@@ -16,17 +16,16 @@ from .anatomy import UVAnatomy
 from .wrinkles import Furrow, bezier, draw_furrows, oriented_noise, taper
 
 
-def _ridge(points, height_mm, width_px) -> Furrow:
-    """A raised line (a Furrow with negative depth) along points."""
-    pts = np.asarray(points, np.float32)
-    n = len(pts)
-    return Furrow(pts, -np.asarray(height_mm, np.float32) * np.ones(n, np.float32), np.full(n, width_px, np.float32))
-
-
 def _valley(points, depth_mm, width_px) -> Furrow:
+    """A line of constant depth (mm, > 0 a valley) and width along points."""
     pts = np.asarray(points, np.float32)
     n = len(pts)
     return Furrow(pts, np.asarray(depth_mm, np.float32) * np.ones(n, np.float32), np.full(n, width_px, np.float32))
+
+
+def _ridge(points, height_mm, width_px) -> Furrow:
+    """A raised line: a valley of negative depth."""
+    return _valley(points, -np.asarray(height_mm, np.float32), width_px)
 
 
 def _ellipse(centre, ru, rv, n=24, start=0.0, stop=2 * np.pi) -> np.ndarray:

@@ -30,6 +30,7 @@ import numpy as np
 
 from ..paths import atomic_write_text
 from .baselines import BilinearBaseline, PCABaseline, rmse_mm
+from .evaluate_edits import spread
 from .net import normalise_age
 
 log = logging.getLogger(__name__)
@@ -62,11 +63,6 @@ def _encode(net, maps, batch=32):
         for k in range(0, len(maps), batch):
             out.append(net.encode(torch.from_numpy(np.ascontiguousarray(maps[k : k + batch]))[:, None])[0].numpy())
     return np.concatenate(out)
-
-
-def _spread(maps: np.ndarray, mask: np.ndarray) -> float:
-    """Mean over the mask of the per-texel standard deviation across maps (K, H, W)."""
-    return float(maps.std(axis=0)[mask].mean())
 
 
 def sdvae_scores(net, corpus, test_rows, mask, sigmas=NOISE_SIGMAS_MM, seed=0) -> dict:
@@ -107,7 +103,7 @@ def age_scores(
         truth = np.stack([gen.render(person, code0, a) for a in ages])  # (A, H, W)
         z = _encode(net, truth)
         at_fixed = _decode(net, z, np.repeat(code0[None], len(ages), 0), np.full(len(ages), fixed_age, np.float32))
-        spreads.append(_spread(at_fixed, mask))
+        spreads.append(spread(at_fixed, mask))
         # Re-age the youngest rendering to every other age.
         young = np.repeat(z[:1], len(ages), 0)
         reaged = _decode(net, young, np.repeat(code0[None], len(ages), 0), np.asarray(ages, np.float32))

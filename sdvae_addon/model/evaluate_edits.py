@@ -363,7 +363,7 @@ def edit_scores(
     }
 
 
-def _spread(maps: np.ndarray, mask: np.ndarray) -> float:
+def spread(maps: np.ndarray, mask: np.ndarray) -> float:
     """Mean over the mask of the per-texel standard deviation across maps (K, H, W)."""
     return float(np.asarray(maps, np.float64).std(axis=0)[mask].mean())  # float64: equal maps spread exactly 0
 
@@ -386,14 +386,14 @@ def disentanglement_scores(codec: Codec, corpus, test_ids, mask, floor_mm: float
         z = codec.encode(maps)
         code0 = np.repeat(corpus.code[rows[n]][None].astype(np.float32), len(rows), 0)
         dec = codec.decode(z, code0, corpus.age[rows].astype(np.float32))
-        within.append(_spread(dec, mask))
+        within.append(spread(dec, mask))
         decoded_neutral.append(dec[n])
-        truth_within.append(_spread(maps, mask))
+        truth_within.append(spread(maps, mask))
         truth_neutral.append(maps[n])
     if not within:
         raise InputFileError(f"{corpus.path}: no test identity has a neutral map; Table 2 needs one per identity")
-    across = _spread(np.stack(decoded_neutral), mask) if len(within) > 1 else 0.0
-    truth_across = _spread(np.stack(truth_neutral), mask) if len(within) > 1 else 0.0
+    across = spread(np.stack(decoded_neutral), mask) if len(within) > 1 else 0.0
+    truth_across = spread(np.stack(truth_neutral), mask) if len(within) > 1 else 0.0
     ignores = len(within) > 1 and across <= floor_mm
     undefined = len(within) < 2 or ignores
     return {
