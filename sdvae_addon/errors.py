@@ -29,3 +29,15 @@ class MissingDependencyError(SdvaeError):
 
 class DownloadError(SdvaeError):
     """A download failed (offline, wrong checksum); the message says how to provide the file locally."""
+
+
+class FitError(SdvaeError):
+    """Fitting the face model to a scan cannot proceed (no face found, too few landmarks, a fit that diverged)."""
+
+
+class UnitsError(FitError):
+    """A scan's length unit cannot be guessed from its size, or disagrees with the unit given."""
+
+
+class FitCancelled(FitError):
+    """The user cancelled a fit; nothing was written."""

@@ -1,0 +1,118 @@
+"""The detail fit (the paper's E_DR): identity code z, expression code and age of a detail model that explain an
+extracted map where it is valid, under the model's latent prior.
+
+    E = Σ_valid (G(z, c, a) − x)² / (2σ²) − log p(z) + |c − c₀|² / (2σ_c²) + box(c ∈ [0, 1], a ∈ trained range)
+
+divided by the number of valid texels, minimised by LBFGS from the encoder's code of the masked map and the best
+of a few starting ages; c₀ is the large-scale fit's expression. The same energy with a PCA basis and its Gaussian
+prior (`fit_pca`) has a closed form: the baseline the evaluation compares with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+
+from ..model import AGE_MAX, AGE_MIN, normalise_age
+
+
+@dataclasses.dataclass(frozen=True)
+class DetailConfig:
+    iterations: int = 25  # LBFGS iterations
+    noise_mm: float = 0.03  # σ: extraction noise of one texel
+    code_sigma: float = 0.3  # σ_c: how far the detail's expression may move from the large-scale expression
+    start_ages_years: tuple[float, ...] = (22.0, 38.0, 55.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class DetailFit:
+    z_id: np.ndarray  # (Z,) float32
+    expression: np.ndarray  # (E,) float32 in [0, 1]
+    age_years: float
+    map_mm: np.ndarray  # (H, W) float32: G(z, c, a)
+    stats: dict
+
+
+def _unnormalise(a: float) -> float:
+    return float((a + 1.0) / 2.0 * (AGE_MAX - AGE_MIN) + AGE_MIN)
+
+
+def fit_sdvae(
+    detail_model,
+    target_mm: np.ndarray,
+    mask: np.ndarray,
+    expression0: np.ndarray,
+    config: DetailConfig = DetailConfig(),
+    start: DetailFit | None = None,
+    step: Callable[[float], None] | None = None,
+) -> DetailFit:
+    """Fit a `DetailModel` (api.DetailModel) to target_mm (H, W) mm where mask (H, W) bool holds; expression0
+    (E,) is the large-scale expression (the code's prior mean). `start` warm-starts from an earlier round."""
+    import torch
+
+    net, prior = detail_model.net, detail_model.prior
+    x = torch.as_tensor(np.where(mask, target_mm, 0.0), dtype=torch.float32)[None, None]
+    m = torch.as_tensor(mask, dtype=torch.float32)[None, None]
+    count = max(float(m.sum()), 1.0)
+    c0 = torch.as_tensor(np.clip(expression0, 0, 1), dtype=torch.float32)[None]
+    inv2s2 = 1.0 / (2 * config.noise_mm**2)
+
+    def energy(z, c, a):
+        g = net.decode(z, c, a)
+        data = (((g - x) ** 2) * m).sum() * inv2s2
+        prior_term = -prior.log_prob(z).sum() if prior is not None else 0.5 * (z**2).sum()
+        code = ((c - c0) ** 2).sum() / (2 * config.code_sigma**2)
+        box = (torch.relu(-c) ** 2 + torch.relu(c - 1) ** 2).sum() + (torch.relu(a.abs() - 1.0) ** 2).sum()
+        return (data + prior_term + code + 1e3 * box) / count, g
+
+    with torch.no_grad():
+        if start is not None:
+            z = torch.as_tensor(start.z_id, dtype=torch.float32)[None]
+            c = torch.as_tensor(start.expression, dtype=torch.float32)[None]
+            ages = [float(normalise_age(start.age_years))]
+        else:
+            z, _ = net.encode(x)
+            c = c0.clone()
+            ages = [float(normalise_age(a)) for a in config.start_ages_years]
+        best = min(ages, key=lambda a: float(energy(z, c, torch.tensor([a]))[0]))
+    z = z.clone().requires_grad_(True)
+    c = c.clone().requires_grad_(True)
+    a = torch.tensor([best], requires_grad=True)
+    opt = torch.optim.LBFGS([z, c, a], lr=1.0, max_iter=config.iterations, line_search_fn="strong_wolfe")
+    calls = [0]
+
+    def closure():
+        opt.zero_grad()
+        e, _ = energy(z, c, a)
+        e.backward()
+        calls[0] += 1
+        if step is not None:
+            step(min(calls[0] / (1.5 * config.iterations), 1.0))
+        return e
+
+    opt.step(closure)
+    with torch.no_grad():
+        c.clamp_(0.0, 1.0)
+        a.clamp_(-1.0, 1.0)
+        e, g = energy(z, c, a)
+    fitted = g[0, 0].numpy().astype(np.float32)
+    rmse = float(np.sqrt(np.mean((fitted - target_mm)[mask] ** 2))) if mask.any() else float("nan")
+    stats = {"energy": float(e), "rmse_valid_mm": rmse, "evaluations": calls[0]}
+    return DetailFit(z[0].detach().numpy().copy(), c[0].detach().numpy().copy(), _unnormalise(float(a)), fitted, stats)
+
+
+def fit_pca(
+    pca, target_mm: np.ndarray, mask: np.ndarray, train_maps: int, noise_mm: float = DetailConfig.noise_mm
+) -> np.ndarray:
+    """The same data term with a PCA basis (`model.baselines.PCABaseline`) and its Gaussian prior on the codes
+    (variance s_k² / (N − 1) per component, N = train_maps): a ridge solve. Returns the (H, W) map in mm (0 outside its mask)."""
+    pix = np.flatnonzero(pca.mask.ravel()) if pca.mask is not None else np.arange(target_mm.size)
+    sel = mask.ravel()[pix]
+    comps = pca.components[:, sel].astype(np.float64)  # (Z, P_valid)
+    resid = target_mm.ravel()[pix][sel] - pca.mean_mm[sel]
+    var = (pca.singular_values_mm**2) / max(train_maps - 1, 1)
+    lhs = comps @ comps.T / noise_mm**2 + np.diag(1.0 / np.maximum(var, 1e-12))
+    code = np.linalg.solve(lhs, comps @ resid / noise_mm**2)
+    return pca.decode(code[None].astype(np.float32))[0]
