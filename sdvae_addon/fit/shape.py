@@ -34,22 +34,24 @@ JAW = slice(0, 17)
 
 @dataclasses.dataclass(frozen=True)
 class ShapeConfig:
-    outer_iterations: int = 10  # correspondence updates
-    inner_iterations: int = 12  # LBFGS iterations per update
-    rigid_iterations: int = 2  # first updates move only the similarity
+    outer_iterations: int = 12  # correspondence updates, each a Gauss-Newton step
+    inner_iterations: int = 6  # LBFGS iterations per update in the last `polish_iterations` updates
+    polish_iterations: int = 2
+    rigid_iterations: int = 0  # first updates move only the similarity
     model_points: int = 3000  # model vertices used for model→scan pairs
     scan_points: int = 5000  # scan points used for scan→model pairs
     landmark_weight: float = 1.0
     landmark_weight_late: float = 0.05  # once ICP has settled, landmarks only keep it from drifting
     jaw_landmark_weight: float = 0.3  # the 17 contour points are silhouette points, not fixed vertices
     icp_weight: float = 1.0
-    identity_prior: float = 2e-4  # per unit coefficient², in cm² of mean squared residual
-    expression_prior: float = 2e-4
+    identity_prior: float = 1e-5  # per unit coefficient², in cm² of mean squared residual
+    expression_prior: float = 1e-5
     box_weight: float = 1.0  # expression coefficients outside [0, 1]
     trim_quantile: float = 0.9  # keep the closest 90 % of the pairs
     normal_cos: float = 0.5  # pairs whose normals differ by more than 60° are dropped
     max_distance_cm: float = 1.5  # pairs farther apart never count
     min_distance_cm: float = 0.15  # the adaptive trim threshold never goes below this
+    prior_anneal: float = 1e2  # coarse to fine: the priors start this much stronger and relax to their value
     free_scale: bool = False  # True for scans without a real unit
 
 
@@ -80,6 +82,33 @@ def _region_cached(model_id: int, model: FaceModel) -> FitRegion:
 
 def _region(model: FaceModel) -> FitRegion:
     return _region_cached(id(model), model)
+
+
+@functools.lru_cache(maxsize=2)
+def limit_basis(model: FaceModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The face area's vertices on the subdivision limit surface (what Blender shows and scans see), as a linear
+    model: neutral (R, 3), identity (I, R, 3), expression (E, R, 3), cm. Catmull-Clark keeps the coarse vertices
+    first, so rows 0..V-1 of any level's matrix are their limit positions."""
+    from ..detail.subdivide import subdivide
+
+    region = _region(model)
+    v = model.num_vertices
+    rows = subdivide(model.topology, v, 1).vertex_matrix[:v][region.vertices].astype(np.float64)
+
+    def lift(basis):  # (K, V, 3) -> (K, R, 3)
+        k = basis.shape[0]
+        flat = np.ascontiguousarray(np.moveaxis(basis, 0, 1).reshape(v, k * 3), dtype=np.float64)
+        return np.moveaxis((rows @ flat).reshape(len(region.vertices), k, 3), 1, 0)
+
+    neutral = rows @ np.asarray(model.neutral_cm, np.float64)
+    return neutral, lift(model.identity_basis_cm), lift(model.expression_basis_cm)
+
+
+def limit_vertices(model: FaceModel, identity, expression) -> np.ndarray:
+    """(R, 3) cm: the face area's limit-surface vertices for coefficients."""
+    neutral, ib, eb = limit_basis(model)
+    return neutral + np.tensordot(np.asarray(identity, np.float64), ib, 1) + np.tensordot(
+        np.asarray(expression, np.float64), eb, 1)
 
 
 def area_normals(x, triangles):
@@ -137,16 +166,23 @@ def fit_shape(
 
     region = _region(model)
     dt = torch.float64
-    neutral, id_basis, exp_basis = (torch.as_tensor(a[region.vertices], dtype=dt) for a in
-                                    (model.neutral_cm, model.identity_basis_cm, model.expression_basis_cm))  # fmt: skip
+    basis_np = limit_basis(model)
+    neutral, id_basis, exp_basis = (torch.as_tensor(a, dtype=dt) for a in basis_np)
     n_id, n_exp = id_basis.shape[0], exp_basis.shape[0]
-    id_flat, exp_flat = id_basis.reshape(n_id, -1), exp_basis.reshape(n_exp, -1)
+    # Preconditioning: every variable moves the surface by about 1 cm (rms) per unit, so LBFGS sees a round bowl.
+    id_scale = id_basis.square().sum(-1).mean(-1).sqrt().clamp_min(1e-6)  # (I,) cm rms per coefficient
+    exp_scale = exp_basis.square().sum(-1).mean(-1).sqrt().clamp_min(1e-6)  # (E,)
+    id_flat = (id_basis / id_scale[:, None, None]).reshape(n_id, -1)
+    exp_flat = (exp_basis / exp_scale[:, None, None]).reshape(n_exp, -1)
+    radius = float(np.sqrt(((neutral - neutral.mean(0)) ** 2).sum(1).mean()))  # cm
     d0 = delta0 or Similarity(1.0, np.eye(3), np.zeros(3))
-    p_id = torch.tensor(np.zeros(n_id) if identity0 is None else identity0, dtype=dt, requires_grad=True)
-    p_exp = torch.tensor(np.zeros(n_exp) if expression0 is None else expression0, dtype=dt, requires_grad=True)
-    p_rot = torch.tensor(_log_rotation(d0.rotation), dtype=dt, requires_grad=True)
+    id0 = np.zeros(n_id) if identity0 is None else np.asarray(identity0, np.float64)
+    exp0 = np.zeros(n_exp) if expression0 is None else np.asarray(expression0, np.float64)
+    p_id = (torch.tensor(id0, dtype=dt) * id_scale).requires_grad_(True)
+    p_exp = (torch.tensor(exp0, dtype=dt) * exp_scale).requires_grad_(True)
+    p_rot = torch.tensor(_log_rotation(d0.rotation) * radius, dtype=dt, requires_grad=True)
     p_t = torch.tensor(d0.translation, dtype=dt, requires_grad=True)
-    p_ls = torch.tensor([np.log(d0.scale)], dtype=dt, requires_grad=config.free_scale)
+    p_ls = torch.tensor([np.log(d0.scale) * radius], dtype=dt, requires_grad=config.free_scale)
     lm_target = torch.as_tensor(np.nan_to_num(landmarks_cm), dtype=dt)
     lm_w = np.where(landmark_ok, 1.0, 0.0)
     lm_w[JAW] *= config.jaw_landmark_weight
@@ -157,14 +193,15 @@ def fit_shape(
     model_sample = rng_points[~region.border[rng_points]]
 
     def rotation():
+        w = p_rot / radius
         k = torch.zeros(3, 3, dtype=dt)
-        k = k.index_put((torch.tensor([2, 0, 1]), torch.tensor([1, 2, 0])), p_rot)
-        k = k.index_put((torch.tensor([1, 2, 0]), torch.tensor([2, 0, 1])), -p_rot)
+        k = k.index_put((torch.tensor([2, 0, 1]), torch.tensor([1, 2, 0])), w)
+        k = k.index_put((torch.tensor([1, 2, 0]), torch.tensor([2, 0, 1])), -w)
         return torch.linalg.matrix_exp(k)
 
     def surface():
         v = neutral + (p_id @ id_flat + p_exp @ exp_flat).reshape(-1, 3)
-        return torch.exp(p_ls) * v @ rotation().T + p_t
+        return torch.exp(p_ls / radius) * v @ rotation().T + p_t
 
     stats = {"icp_median_mm": [], "landmark_rms_mm": []}
     for outer in range(config.outer_iterations):
@@ -176,6 +213,22 @@ def fit_shape(
         pairs = _correspondences(x, nx, region, model_sample, target, config)
         stats["icp_median_mm"].append(pairs.median_cm * 10)
         w_lm = config.landmark_weight if outer < config.outer_iterations // 2 else config.landmark_weight_late
+        free = max(config.outer_iterations - config.rigid_iterations - 1, 1)
+        anneal = config.prior_anneal ** max(0.0, 1.0 - (outer - config.rigid_iterations) / free)
+        # Gauss-Newton on pose and coefficients for these correspondences (the energy is quadratic in the
+        # coefficients and nearly so in a small pose change), then LBFGS polishes with the exact normals.
+        with torch.no_grad():
+            pose = (float(torch.exp(p_ls / radius)), rotation().numpy(), p_t.numpy().copy())
+            lw = np.asarray(lm_w) * w_lm
+            coeffs = np.r_[(p_id / id_scale).numpy(), (p_exp / exp_scale).numpy()]
+            scale, rot, trans, c = _gauss_newton(basis_np, pose, coeffs, pairs, nx, lm_target.numpy(), lw, region,
+                                                 config, anneal, None if couple is None else couple.numpy(),
+                                                 couple_weight, free_scale=config.free_scale, rigid=rigid)  # fmt: skip
+            p_rot.copy_(torch.as_tensor(_log_rotation(rot) * radius))
+            p_t.copy_(torch.as_tensor(trans))
+            p_ls.copy_(torch.as_tensor([np.log(scale) * radius]))
+            p_id.copy_(torch.as_tensor(c[:n_id]) * id_scale)
+            p_exp.copy_(torch.as_tensor(c[n_id:]) * exp_scale)
         params = [p_rot, p_t] + ([p_ls] if config.free_scale else []) + ([] if rigid else [p_id, p_exp])
         opt = torch.optim.LBFGS(params, lr=1.0, max_iter=config.inner_iterations, line_search_fn="strong_wolfe")
         q_m2s = torch.as_tensor(pairs.m2s_points, dtype=dt)
@@ -195,27 +248,102 @@ def fit_shape(
             else:
                 r_s2m = (d * d).sum(-1)
             e_icp = _mean(r_m2s) + _mean(r_s2m)
-            box = torch.relu(-p_exp) ** 2 + torch.relu(p_exp - 1.0) ** 2
+            ident, expr = p_id / id_scale, p_exp / exp_scale
+            box = torch.relu(-expr) ** 2 + torch.relu(expr - 1.0) ** 2
             e = w_lm * e_lm + config.icp_weight * e_icp
-            e = e + config.identity_prior * (p_id**2).sum() + config.expression_prior * (p_exp**2).sum()
+            e = e + anneal * (config.identity_prior * (ident**2).sum() + config.expression_prior * (expr**2).sum())
             e = e + config.box_weight * box.sum()
             if couple is not None and couple_weight > 0:
-                e = e + couple_weight * ((p_exp - couple) ** 2).sum()
+                e = e + couple_weight * ((expr - couple) ** 2).sum()
             e.backward()
             return e
 
-        opt.step(closure)
+        if outer >= config.outer_iterations - config.polish_iterations and config.inner_iterations > 0:
+            opt.step(closure)
         with torch.no_grad():
             x = surface()
             stats["landmark_rms_mm"].append(float(10 * ((lm_w * ((x[region.landmarks] - lm_target) ** 2).sum(-1)).sum()).sqrt()))
         if step is not None:
             step((outer + 1) / config.outer_iterations)
     with torch.no_grad():
-        p_exp.clamp_(0.0, 1.0)
         rot = rotation().numpy()
-    delta = Similarity(float(np.exp(p_ls.item())), rot, p_t.detach().numpy().copy())
+        ident = (p_id / id_scale).numpy().copy()
+        expr = (p_exp / exp_scale).clamp(0.0, 1.0).numpy().copy()
+    delta = Similarity(float(np.exp(p_ls.item() / radius)), rot, p_t.detach().numpy().copy())
     stats["pairs"] = [int(len(pairs.m2s_model)), int(len(pairs.s2m_model))]
-    return ShapeFit(init.compose(delta), p_id.detach().numpy().copy(), p_exp.detach().numpy().copy(), delta, stats)
+    return ShapeFit(init.compose(delta), ident, expr, delta, stats)
+
+
+def _gauss_newton(basis, pose, coeffs, pairs, nx, lm_target, lm_w, region, cfg, anneal, couple, couple_weight,
+                  free_scale: bool, rigid: bool):
+    """One Gauss-Newton step of the fit's energy in the pose (rotation, translation, log-scale) and the
+    coefficients (I + E) for fixed correspondences and normals; the expression is then clamped to [0, 1] and the
+    rest solved again. Returns the new (scale, rotation, translation, coefficients)."""
+    from scipy.linalg import expm
+
+    neutral, ib, eb = basis
+    full = np.concatenate([ib, eb])  # (K, R, 3)
+    n_id, k = len(ib), len(full)
+    s, rot, t = pose
+    v = neutral + np.tensordot(coeffs, full, 1)  # (R, 3) current vertices, model units
+    rows, rhs = [], []
+
+    def add(idx, normals, targets, weight):
+        if len(idx) == 0:
+            return
+        p = s * v[idx] @ rot.T  # (P, 3) before translation
+        r0 = targets - (p + t)
+        b = s * np.einsum("kpd,ed->kpe", full[:, idx], rot)  # (K, P, 3): d x / d c
+        w = np.sqrt(weight)
+        if normals is None:  # point to point: three rows per pair
+            rot_cols = np.cross(np.eye(3)[None, :, :], p[:, None, :])  # (P, 3 axes, 3): d x / d omega_a = e_a × p
+            jac = np.concatenate([rot_cols.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (len(p), 3, 3)),
+                                  p[:, :, None], b.transpose(1, 2, 0)], axis=2)  # fmt: skip
+            rows.append(w * jac.reshape(-1, 7 + k))
+            rhs.append(w * r0.reshape(-1))
+        else:
+            jac = np.concatenate([np.cross(p, normals), normals, (p * normals).sum(-1, keepdims=True),
+                                  np.einsum("kpd,pd->pk", b, normals)], axis=1)  # fmt: skip
+            rows.append(w * jac)
+            rhs.append(w * (r0 * normals).sum(-1))
+
+    add(pairs.m2s_model, pairs.m2s_normals, pairs.m2s_points, cfg.icp_weight / max(len(pairs.m2s_model), 1))
+    s2m_n = nx[pairs.s2m_model] if pairs.m2s_normals is not None else None
+    add(pairs.s2m_model, s2m_n, pairs.s2m_points, cfg.icp_weight / max(len(pairs.s2m_model), 1))
+    lm_idx = np.flatnonzero(lm_w > 0)
+    for j in lm_idx:
+        add(region.landmarks[j : j + 1], None, lm_target[j : j + 1], float(lm_w[j]))
+    a, b = np.concatenate(rows), np.concatenate(rhs)
+    reg = np.r_[np.full(7, 1e-9), anneal * np.r_[np.full(n_id, cfg.identity_prior), np.full(len(eb), cfg.expression_prior)]]
+    # The priors act on the new coefficients c + dc: their gradient at c enters the right-hand side.
+    prior_rhs = -reg * np.r_[np.zeros(7), coeffs]
+    if couple is not None and couple_weight > 0:
+        reg[7 + n_id :] += couple_weight
+        prior_rhs[7 + n_id :] -= couple_weight * (coeffs[n_id:] - couple)
+    fixed = np.zeros(7 + k, bool)
+    if not free_scale:
+        fixed[6] = True
+    if rigid:
+        fixed[7:] = True
+    ata, atb = a.T @ a + np.diag(reg), a.T @ b + prior_rhs
+    delta = np.zeros(7 + k)
+    for _ in range(4):  # expression bounds: coefficients that leave [0, 1] are held at the bound
+        free = ~fixed
+        delta[free] = np.linalg.solve(ata[np.ix_(free, free)], atb[free] - ata[np.ix_(free, fixed)] @ delta[fixed])
+        e = coeffs[n_id:] + delta[7 + n_id :]
+        out = np.r_[np.zeros(7 + n_id, bool), (e < -1e-9) | (e > 1 + 1e-9)] & ~fixed
+        if not out.any():
+            break
+        delta[7 + n_id :] = np.clip(e, 0.0, 1.0) - coeffs[n_id:]
+        fixed |= out
+    omega, dt, dls = delta[:3], delta[3:6], delta[6]
+    c = coeffs + delta[7:]
+    c[n_id:] = np.clip(c[n_id:], 0.0, 1.0)
+    return s * float(np.exp(dls)), expm(_skew(omega)) @ rot, t + dt, c
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
 
 
 def _mean(r):
