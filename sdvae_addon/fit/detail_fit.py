@@ -20,7 +20,8 @@ from ..model import AGE_MAX, AGE_MIN, normalise_age
 
 @dataclasses.dataclass(frozen=True)
 class DetailConfig:
-    iterations: int = 25  # LBFGS iterations
+    iterations: int = 8  # LBFGS iterations of the first round (a decoder pass and its gradient ~1 s on 2 cores)
+    refine_iterations: int = 2  # LBFGS iterations of later rounds (warm-started)
     noise_mm: float = 0.03  # σ: extraction noise of one texel
     code_sigma: float = 0.3  # σ_c: how far the detail's expression may move from the large-scale expression
     start_ages_years: tuple[float, ...] = (22.0, 38.0, 55.0)
@@ -80,7 +81,8 @@ def fit_sdvae(
     z = z.clone().requires_grad_(True)
     c = c.clone().requires_grad_(True)
     a = torch.tensor([best], requires_grad=True)
-    opt = torch.optim.LBFGS([z, c, a], lr=1.0, max_iter=config.iterations, line_search_fn="strong_wolfe")
+    iters = config.iterations if start is None else config.refine_iterations
+    opt = torch.optim.LBFGS([z, c, a], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe")
     calls = [0]
 
     def closure():
@@ -89,7 +91,7 @@ def fit_sdvae(
         e.backward()
         calls[0] += 1
         if step is not None:
-            step(min(calls[0] / (1.5 * config.iterations), 1.0))
+            step(min(calls[0] / (1.25 * iters), 1.0))
         return e
 
     opt.step(closure)
@@ -100,7 +102,8 @@ def fit_sdvae(
     fitted = g[0, 0].numpy().astype(np.float32)
     rmse = float(np.sqrt(np.mean((fitted - target_mm)[mask] ** 2))) if mask.any() else float("nan")
     stats = {"energy": float(e), "rmse_valid_mm": rmse, "evaluations": calls[0]}
-    return DetailFit(z[0].detach().numpy().copy(), c[0].detach().numpy().copy(), _unnormalise(float(a)), fitted, stats)
+    age = _unnormalise(float(a.detach()))
+    return DetailFit(z[0].detach().numpy().copy(), c[0].detach().numpy().copy(), age, fitted, stats)
 
 
 def fit_pca(

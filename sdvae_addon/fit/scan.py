@@ -37,7 +37,7 @@ class FitConfig:
     rounds: int = 3  # alternations of large-scale and detail fits (the paper: three)
     shape: ShapeConfig = ShapeConfig()
     refine_outer_iterations: int = 3  # correspondence updates of the large-scale fit in later rounds
-    couple_weight: float = 1e-3  # later rounds: pull the large-scale expression towards the detail code
+    couple_weight: float = 1e-5  # later rounds: pull the large-scale expression towards the detail code
     extract: ExtractConfig = ExtractConfig()
     detail: DetailConfig = DetailConfig()
     extract_levels: int = 1  # subdivision of the surface the rays start from
@@ -52,7 +52,7 @@ class FitConfig:
         return dataclasses.replace(
             self,
             shape=dataclasses.replace(self.shape, inner_iterations=max(1, n)),
-            detail=dataclasses.replace(self.detail, iterations=max(1, n)),
+            detail=dataclasses.replace(self.detail, iterations=max(1, n), refine_iterations=max(1, n // 3)),
         )
 
 
@@ -170,8 +170,9 @@ def fit_scan(
     shape_cfg = dataclasses.replace(cfg.shape, free_scale=not units_info.metric)
     shape = detail = extraction = None
     for r in range(cfg.rounds):
-        scfg = shape_cfg if r == 0 else dataclasses.replace(shape_cfg, outer_iterations=cfg.refine_outer_iterations,
-                                                            rigid_iterations=0)  # fmt: skip
+        scfg = shape_cfg if r == 0 else dataclasses.replace(  # warm-started: no coarse-to-fine prior again
+            shape_cfg, outer_iterations=cfg.refine_outer_iterations, rigid_iterations=0, prior_anneal=1.0,
+            polish_iterations=1)
         shape = clock.stage(
             f"shape {r + 1}/{cfg.rounds}", fit_shape, model, target, lm_model, inliers, init, scfg,
             identity0=None if shape is None else shape.identity, expression0=None if shape is None else shape.expression,

@@ -104,6 +104,17 @@ def limit_basis(model: FaceModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return neutral, lift(model.identity_basis_cm), lift(model.expression_basis_cm)
 
 
+_STACKED: dict = {}
+
+
+def _stacked(basis) -> np.ndarray:
+    key = id(basis[1])
+    if key not in _STACKED:
+        _STACKED.clear()
+        _STACKED[key] = np.concatenate([basis[1], basis[2]])
+    return _STACKED[key]
+
+
 def limit_vertices(model: FaceModel, identity, expression) -> np.ndarray:
     """(R, 3) cm: the face area's limit-surface vertices for coefficients."""
     neutral, ib, eb = limit_basis(model)
@@ -230,7 +241,9 @@ def fit_shape(
             p_id.copy_(torch.as_tensor(c[:n_id]) * id_scale)
             p_exp.copy_(torch.as_tensor(c[n_id:]) * exp_scale)
         params = [p_rot, p_t] + ([p_ls] if config.free_scale else []) + ([] if rigid else [p_id, p_exp])
-        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=config.inner_iterations, line_search_fn="strong_wolfe")
+        polish = outer >= config.outer_iterations - config.polish_iterations and config.inner_iterations > 0
+        if polish:
+            opt = torch.optim.LBFGS(params, lr=1.0, max_iter=config.inner_iterations, line_search_fn="strong_wolfe")
         q_m2s = torch.as_tensor(pairs.m2s_points, dtype=dt)
         n_m2s = None if pairs.m2s_normals is None else torch.as_tensor(pairs.m2s_normals, dtype=dt)
         q_s2m = torch.as_tensor(pairs.s2m_points, dtype=dt)
@@ -258,7 +271,7 @@ def fit_shape(
             e.backward()
             return e
 
-        if outer >= config.outer_iterations - config.polish_iterations and config.inner_iterations > 0:
+        if polish:
             opt.step(closure)
         with torch.no_grad():
             x = surface()
@@ -282,10 +295,10 @@ def _gauss_newton(basis, pose, coeffs, pairs, nx, lm_target, lm_w, region, cfg, 
     from scipy.linalg import expm
 
     neutral, ib, eb = basis
-    full = np.concatenate([ib, eb])  # (K, R, 3)
+    full = _stacked(basis)  # (K, R, 3)
     n_id, k = len(ib), len(full)
     s, rot, t = pose
-    v = neutral + np.tensordot(coeffs, full, 1)  # (R, 3) current vertices, model units
+    v = neutral + (coeffs @ full.reshape(k, -1)).reshape(-1, 3)  # (R, 3) current vertices, model units
     rows, rhs = [], []
 
     def add(idx, normals, targets, weight):
@@ -294,25 +307,24 @@ def _gauss_newton(basis, pose, coeffs, pairs, nx, lm_target, lm_w, region, cfg, 
         p = s * v[idx] @ rot.T  # (P, 3) before translation
         r0 = targets - (p + t)
         b = s * np.einsum("kpd,ed->kpe", full[:, idx], rot)  # (K, P, 3): d x / d c
-        w = np.sqrt(weight)
+        w = np.sqrt(np.broadcast_to(np.asarray(weight, np.float64), (len(idx),)))[:, None]
         if normals is None:  # point to point: three rows per pair
             rot_cols = np.cross(np.eye(3)[None, :, :], p[:, None, :])  # (P, 3 axes, 3): d x / d omega_a = e_a × p
             jac = np.concatenate([rot_cols.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (len(p), 3, 3)),
                                   p[:, :, None], b.transpose(1, 2, 0)], axis=2)  # fmt: skip
-            rows.append(w * jac.reshape(-1, 7 + k))
-            rhs.append(w * r0.reshape(-1))
+            rows.append((w[:, :, None] * jac).reshape(-1, 7 + k))
+            rhs.append((w * r0).reshape(-1))
         else:
             jac = np.concatenate([np.cross(p, normals), normals, (p * normals).sum(-1, keepdims=True),
                                   np.einsum("kpd,pd->pk", b, normals)], axis=1)  # fmt: skip
             rows.append(w * jac)
-            rhs.append(w * (r0 * normals).sum(-1))
+            rhs.append(w[:, 0] * (r0 * normals).sum(-1))
 
     add(pairs.m2s_model, pairs.m2s_normals, pairs.m2s_points, cfg.icp_weight / max(len(pairs.m2s_model), 1))
     s2m_n = nx[pairs.s2m_model] if pairs.m2s_normals is not None else None
     add(pairs.s2m_model, s2m_n, pairs.s2m_points, cfg.icp_weight / max(len(pairs.s2m_model), 1))
     lm_idx = np.flatnonzero(lm_w > 0)
-    for j in lm_idx:
-        add(region.landmarks[j : j + 1], None, lm_target[j : j + 1], float(lm_w[j]))
+    add(region.landmarks[lm_idx], None, lm_target[lm_idx], lm_w[lm_idx])
     a, b = np.concatenate(rows), np.concatenate(rhs)
     reg = np.r_[np.full(7, 1e-9), anneal * np.r_[np.full(n_id, cfg.identity_prior), np.full(len(eb), cfg.expression_prior)]]
     # The priors act on the new coefficients c + dc: their gradient at c enters the right-hand side.
