@@ -437,6 +437,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeat", type=int, default=5, help="runs per timing (median reported)")
     p.set_defaults(func=cmd_bench)
+
+    from .fit.commands import add_parsers as add_fit_parsers  # light: the commands import their modules when run
+
+    add_fit_parsers(sub, _whole)
     return ap
 
 

@@ -1,0 +1,108 @@
+"""The fitting commands of `python -m sdvae_addon`: fit-scan, eval-fit (imported only when they run)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def cmd_fit_scan(args) -> int:
+    from tqdm import tqdm
+
+    from .landmark_io import read_landmarks
+    from .scan import fit_scan, load_scan, write_fit
+
+    scan = load_scan(args.scan, units=args.units)
+    landmarks = read_landmarks(args.landmarks) if args.landmarks else None
+    bar = tqdm(total=1000, desc="fit-scan", unit="‰", disable=None, bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+
+    def progress(stage: str, fraction: float):
+        bar.set_description(f"fit-scan: {stage}")
+        bar.update(max(0, int(1000 * fraction) - bar.n))
+
+    try:
+        fit = fit_scan(
+            scan, landmarks=landmarks, checkpoint=args.checkpoint, iterations=args.iterations, units=args.units,
+            progress=progress,
+        )  # fmt: skip
+    finally:
+        bar.close()
+    paths = write_fit(fit, args.out)
+    for w in fit.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    r = fit.report
+    d = r["scan_to_surface_mm"]
+    times = ", ".join(f"{k} {v:.1f} s" for k, v in r["time_s"].items())
+    print(f"units {r['units']}{' (guessed)' if r['units_guessed'] else ''}, coverage {r['coverage']:.1%}, "
+          f"age {r['age_years']:.0f}", file=sys.stderr)  # fmt: skip
+    if d.get("before_details") and d.get("after_details"):
+        b, a = d["before_details"], d["after_details"]
+        print(f"scan to surface (mm): median {b['median']:.3f} -> {a['median']:.3f}, p90 {b['p90']:.3f} -> "
+              f"{a['p90']:.3f}, p99 {b['p99']:.3f} -> {a['p99']:.3f}", file=sys.stderr)  # fmt: skip
+    print(f"time: {times}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(r, indent=1))
+    else:
+        print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def cmd_eval_fit(args) -> int:
+    from .evaluate import EvalConfig, evaluate_scan_fits, write_report
+
+    cfg = EvalConfig(cases=args.cases, seed=args.seed, levels=args.levels)
+    report = evaluate_scan_fits(cfg, checkpoint=args.checkpoint, progress=_printer())
+    out = Path(args.out)
+    paths = write_report(report, out)
+    print(json.dumps(report["summary"], indent=1))
+    print(f"wrote {', '.join(str(p) for p in paths)}", file=sys.stderr)
+    return 0
+
+
+def _printer():
+    def show(text: str):
+        print(text, file=sys.stderr, flush=True)
+
+    return show
+
+
+def add_parsers(sub, whole) -> None:
+    """Register fit-scan and eval-fit on the CLI's subparsers (`whole` is cli._whole)."""
+
+
+    p = sub.add_parser(
+        "fit-scan",
+        help="fit the face model and SDVAE to a 3D face scan (paper §4.1)",
+        description="Fit similarity, identity and expression of the face model, then the detail model's identity "
+        "code, expression and age, to a scan (OBJ, PLY, STL, GLB/glTF; mesh or point cloud), from 68 Multi-PIE "
+        "landmarks. Writes OUT/detailed.obj (scan space and unit), extracted_map.exr and fitted_map.exr (mm), "
+        "mask.png, params.json and report.json.",
+    )
+    p.add_argument("scan", help="the scan file")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--landmarks", metavar="FILE", help="68 landmarks in the scan's space (.txt, .npy or .json)")
+    p.add_argument("--units", choices=("auto", "mm", "cm", "m", "face"), default="auto",
+                   help="the scan's length unit (auto: guessed from the face's size; face: a scan without a real "
+                   "unit, scaled by the face model)")  # fmt: skip
+    p.add_argument("--checkpoint", default="default", help="detail model: a shipped name, .safetensors or run folder")
+    p.add_argument("--iterations", type=whole(1), metavar="N", help="LBFGS iterations per stage (default: built in)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_fit_scan)
+
+    p = sub.add_parser(
+        "eval-fit",
+        help="evaluate scan fitting on synthetic scans with ground truth",
+        description="Synthetic scans (random identity and expression, a generator detail map of held-out "
+        "identities, random pose and unit, noise, holes, decimation) fitted end to end; detail-map RMSE in the "
+        "visible and missing regions for the zero map, the extracted map, a PCA-128 prior fit and SDVAE, and the "
+        "edit test. Writes REPORT (.json) and a picture beside it (.png).",
+    )
+    p.add_argument("what", choices=["scan"])
+    p.add_argument("--out", required=True, metavar="REPORT", help="report file (.json); the picture goes beside it")
+    p.add_argument("--cases", type=whole(1), default=4, help="number of synthetic scans (default 4)")
+    p.add_argument("--seed", type=whole(0), default=0, help="seed of the cases (default 0)")
+    p.add_argument("--levels", type=whole(1), default=2, help="subdivision of the synthetic scans (default 2)")
+    p.add_argument("--checkpoint", default="default", help="detail model")
+    p.set_defaults(func=cmd_eval_fit)
+

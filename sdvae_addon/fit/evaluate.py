@@ -1,0 +1,183 @@
+"""`eval-fit scan`: scan fitting end to end on synthetic scans with ground truth (issue 18, item 6).
+
+Per case: detail-map RMSE against the truth in the visible and in the missing region for the large-scale fit
+alone (zero map), the extracted map (visible only), the same energy with a PCA-128 basis (fitted on generator maps
+of the training seed) and SDVAE; the large-scale errors (similarity, surface); and the edit test: the fitted
+identity decoded at other expressions and ages against the generator's truth, beside leaving the map unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..paths import atomic_path, atomic_write_text
+from .synthetic import HOLES, make_synthetic_scan
+
+TRAIN_SEED = 0  # the corpus seed the shipped checkpoint was trained on
+EDIT_EXPRESSIONS = (1, 3, 11)  # FaceScape table rows: smile, anger, lip puckerer
+EDIT_AGE_SHIFT_YEARS = 25.0
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    cases: int = 4
+    seed: int = 0
+    levels: int = 2  # subdivision of the synthetic scans (2: ~170k vertices before decimation)
+    pca_latent: int = 128
+    pca_identities: int = 16  # x 20 expressions of the training seed
+
+
+def _rmse(a, b, mask) -> float | None:
+    return float(np.sqrt(np.mean((a - b)[mask] ** 2))) if mask.any() else None
+
+
+def train_pca(model, gen, cfg: EvalConfig):
+    """PCA-128 of generator maps of the training seed (each expression its own capture, as the corpus)."""
+    from ..corpus.expressions import expression_table
+    from ..model.baselines import PCABaseline
+
+    table = expression_table(model.expression_names)
+    maps = []
+    for i in range(cfg.pca_identities):
+        person = gen.identity(TRAIN_SEED, i)
+        maps += [gen.render(person, code, capture=e) for e, code in enumerate(table)]
+    maps = np.stack(maps)
+    return PCABaseline.fit(maps, cfg.pca_latent, mask=gen.anatomy.face_mask > 0), len(maps)
+
+
+def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", progress=None) -> dict:
+    from ..api import DetailModel
+    from ..corpus.expressions import expression_table
+    from ..corpus.generator import DetailGenerator
+    from ..facemodel.ict import load_ict
+    from .detail_fit import fit_pca
+    from .scan import fit_scan
+    from .shape import limit_vertices
+
+    say = progress or (lambda text: None)
+    model = load_ict()
+    gen = DetailGenerator(model)
+    dm = DetailModel.load(checkpoint)
+    face = gen.anatomy.face_mask > 0.5
+    t = time.perf_counter()
+    pca, n_train = train_pca(model, gen, cfg)
+    say(f"PCA-{cfg.pca_latent} on {n_train} generator maps of seed {TRAIN_SEED}: {time.perf_counter() - t:.0f} s")
+    table = expression_table(model.expression_names)
+    cases, pictures = [], []
+    for k in range(cfg.cases):
+        rng = np.random.default_rng([cfg.seed, k])
+        hole = HOLES[k % len(HOLES)]
+        syn = make_synthetic_scan(
+            model, gen, seed=cfg.seed * 1000 + k, levels=cfg.levels, hole=hole,
+            decimate_mm=float(rng.uniform(0.5, 0.9)) if k % 2 else None,
+        )  # fmt: skip
+        fit = fit_scan(syn.scan, landmarks=syn.landmarks, face_model=model, detail_model=dm)
+        truth = syn.map_mm
+        visible = fit.mask & face & ~syn.missing
+        missing = face & syn.missing
+        pca_map = fit_pca(pca, fit.extracted_map_mm, fit.mask, n_train) * gen.anatomy.face_mask
+        rows = {
+            "zero": {"visible": _rmse(0 * truth, truth, visible), "missing": _rmse(0 * truth, truth, missing)},
+            "extracted": {"visible": _rmse(fit.extracted_map_mm, truth, visible), "missing": None},
+            "pca128": {"visible": _rmse(pca_map, truth, visible), "missing": _rmse(pca_map, truth, missing)},
+            "sdvae": {"visible": _rmse(fit.fitted_map_mm, truth, visible),
+                      "missing": _rmse(fit.fitted_map_mm, truth, missing)},  # fmt: skip
+        }
+        # The edit test: other expressions and ages of the same person, against the generator's truth.
+        completed = np.where(fit.mask, fit.extracted_map_mm, fit.fitted_map_mm)
+        source = dm.decode(fit.z_id, fit.detail_expression, fit.age_years) * gen.anatomy.face_mask
+        edits = {"unchanged": [], "direct": [], "residual": []}
+        targets = [(table[e], syn.age_years) for e in EDIT_EXPRESSIONS]
+        targets += [(syn.expression, min(syn.age_years + EDIT_AGE_SHIFT_YEARS, 68.0)),
+                    (syn.expression, max(syn.age_years - EDIT_AGE_SHIFT_YEARS, 16.0))]  # fmt: skip
+        for code, age in targets:
+            want = gen.render(syn.person, code, age=age)
+            direct = dm.decode(fit.z_id, code, age) * gen.anatomy.face_mask
+            edits["unchanged"].append(_rmse(fit.fitted_map_mm, want, face))
+            edits["direct"].append(_rmse(direct, want, face))
+            edits["residual"].append(_rmse(completed + direct - source, want, face))
+        true_v = syn.similarity.apply(limit_vertices(model, syn.identity, syn.expression))
+        fit_v = fit.similarity.apply(limit_vertices(model, fit.identity, fit.expression))
+        rel = fit.similarity.rotation.T @ syn.similarity.rotation
+        case = {
+            "case": k,
+            "hole": hole,
+            "units": syn.units,
+            "noise_mm": syn.noise_mm,
+            "scan_vertices": int(len(syn.scan.vertices)),
+            "age_years": syn.age_years,
+            "fitted_age_years": fit.age_years,
+            "rotation_error_deg": float(np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))),
+            "scale_error": float(fit.similarity.scale / syn.similarity.scale - 1),
+            "surface_rms_mm": float(np.sqrt(((true_v - fit_v) ** 2).sum(1).mean()) * 10 / syn.similarity.scale),
+            "coverage": fit.report["coverage"],
+            "rmse_mm": rows,
+            "edit_rmse_mm": {k2: float(np.mean(v)) for k2, v in edits.items()},
+            "scan_to_surface_mm": fit.report["scan_to_surface_mm"],
+            "time_s": fit.report["time_s"],
+        }
+        cases.append(case)
+        pictures.append((truth, fit.extracted_map_mm, pca_map, fit.fitted_map_mm, fit.mask, syn.missing, hole))
+        say(f"case {k} ({hole}, {syn.units}, {len(syn.scan.vertices):,} vertices): visible zero/extracted/PCA/SDVAE "
+            + "/".join(f"{rows[m]['visible']:.4f}" for m in ("zero", "extracted", "pca128", "sdvae"))
+            + f" mm, missing zero/PCA/SDVAE " + "/".join(f"{rows[m]['missing']:.4f}" for m in ("zero", "pca128", "sdvae"))
+            + f" mm; edit unchanged/direct/residual " + "/".join(f"{case['edit_rmse_mm'][m]:.4f}"
+                                                                for m in ("unchanged", "direct", "residual"))
+            + f"; {fit.report['time_s']['total']:.0f} s")  # fmt: skip
+    return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "cases": cases,
+            "summary": _summary(cases), "_pictures": pictures}  # fmt: skip
+
+
+def _summary(cases: list[dict]) -> dict:
+    def mean(method, region):
+        vals = [c["rmse_mm"][method][region] for c in cases if c["rmse_mm"][method][region] is not None]
+        return float(np.mean(vals)) if vals else None
+
+    out = {f"{m}_{r}_mm": mean(m, r) for m in ("zero", "extracted", "pca128", "sdvae") for r in ("visible", "missing")}
+    out.pop("extracted_missing_mm")
+    for k in ("unchanged", "direct", "residual"):
+        out[f"edit_{k}_mm"] = float(np.mean([c["edit_rmse_mm"][k] for c in cases]))
+    out["surface_rms_mm"] = float(np.mean([c["surface_rms_mm"] for c in cases]))
+    out["rotation_error_deg"] = float(np.mean([c["rotation_error_deg"] for c in cases]))
+    out["targets"] = {
+        "visible_sdvae_le_half_zero": out["sdvae_visible_mm"] <= 0.5 * out["zero_visible_mm"],
+        "missing_sdvae_below_pca": out["sdvae_missing_mm"] < out["pca128_missing_mm"],
+        "missing_sdvae_below_zero": out["sdvae_missing_mm"] < out["zero_missing_mm"],
+        "edit_direct_below_unchanged": out["edit_direct_mm"] < out["edit_unchanged_mm"],
+    }
+    return out
+
+
+def write_report(report: dict, out: Path) -> list[Path]:
+    """REPORT.json and REPORT.png (one case per row: truth, extracted, PCA-128 fit, SDVAE fit, mask), atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    data = {k: v for k, v in report.items() if not k.startswith("_")}
+    atomic_write_text(out, json.dumps(data, indent=1) + "\n")
+    pics = report["_pictures"]
+    fig, axes = plt.subplots(len(pics), 5, figsize=(10, 2.1 * len(pics)), squeeze=False)
+    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "valid (white), hole (grey)")
+    for row, (truth, ex, pca_map, fitted, mask, missing, hole) in zip(axes, pics):
+        for ax, img, title in zip(row, (truth, ex, pca_map, fitted), titles):
+            ax.imshow(img, origin="lower", cmap="RdBu_r", vmin=-0.12, vmax=0.12)
+            ax.set_title(title, fontsize=8)
+        row[4].imshow(mask * 1.0 + missing * 0.4, origin="lower", cmap="gray", vmin=0, vmax=1.4)
+        row[4].set_title(f"{titles[4]}: {hole}", fontsize=8)
+        for ax in row:
+            ax.set_axis_off()
+    fig.suptitle("eval-fit scan: detail maps (mm, ±0.12), forehead up", fontsize=9)
+    fig.tight_layout()
+    png = out.with_suffix(".png")
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    return [out, png]
