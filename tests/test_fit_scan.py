@@ -1,0 +1,305 @@
+"""Fitting to 3D scans (issue 18): every stage against known truth on synthetic scans, the real LeePerrySmith scan
+end to end, bad input by type and message."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sdvae_addon.errors import FitCancelled, FitError, InputFileError, UnitsError
+
+ROOT = Path(__file__).resolve().parent.parent
+LPS = ROOT.parent / "shared" / "assets" / "scans" / "LeePerrySmith" / "LeePerrySmith.glb"
+LPS_LANDMARKS = ROOT / "tests" / "data" / "LeePerrySmith.landmarks.json"
+
+
+@pytest.fixture(scope="module")
+def generator(ict_model):
+    from sdvae_addon.corpus.generator import DetailGenerator
+
+    return DetailGenerator(ict_model)
+
+
+@pytest.fixture(scope="module")
+def detail_model():
+    from sdvae_addon.api import DetailModel
+
+    return DetailModel.load("default")
+
+
+@pytest.fixture(scope="module")
+def synthetic(ict_model, generator):
+    from sdvae_addon.fit.synthetic import make_synthetic_scan
+
+    return make_synthetic_scan(ict_model, generator, seed=5, levels=1, hole="cheek", units="mm")
+
+
+def quick_config(**kw):
+    from sdvae_addon.fit.detail_fit import DetailConfig
+    from sdvae_addon.fit.scan import FitConfig
+    from sdvae_addon.fit.shape import ShapeConfig
+
+    base = FitConfig(
+        rounds=1, output_levels=1, shape=ShapeConfig(outer_iterations=8, inner_iterations=3, polish_iterations=1),
+        detail=DetailConfig(iterations=2, start_ages_years=(40.0,)),
+    )  # fmt: skip
+    return dataclasses.replace(base, **kw)
+
+
+def rotation_error_deg(a, b) -> float:
+    r = a.T @ b
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
+
+
+# ---------------------------------------------------------------------------------------------- similarity, units
+def test_robust_similarity_recovers_pose_and_rejects_outliers():
+    from sdvae_addon.fit.align import Similarity, robust_similarity
+    from sdvae_addon.fit.synthetic import random_rotation
+
+    rng = np.random.default_rng(0)
+    src = rng.normal(0, 5, (68, 3))
+    truth = Similarity(10.0, random_rotation(rng, 170), np.array([100.0, -50.0, 3.0]))
+    dst = truth.apply(src)
+    bad = [3, 17, 40, 41, 60]
+    dst[bad] += rng.normal(0, 80, (5, 3))  # 8 cm off in mm: wrong detections
+    dst[[10, 11]] = np.nan  # unknown
+    fit = robust_similarity(src, dst)
+    assert abs(fit.similarity.scale - 10.0) < 1e-9
+    assert rotation_error_deg(fit.similarity.rotation, truth.rotation) < 1e-6
+    np.testing.assert_allclose(fit.similarity.translation, truth.translation, atol=1e-6)
+    assert set(np.flatnonzero(~fit.inliers)) == set(bad) | {10, 11}
+
+
+def test_units_from_the_fitted_scale():
+    from sdvae_addon.fit.align import resolve_units
+
+    assert resolve_units(9.0).name == "mm" and resolve_units(9.0).guessed
+    assert resolve_units(1.2).name == "cm"
+    assert resolve_units(0.011).name == "m"
+    assert resolve_units(0.2, "face").mm_per_unit == pytest.approx(50.0)
+    with pytest.raises(UnitsError, match="cannot guess the scan's unit.*--units face"):
+        resolve_units(0.2)
+    with pytest.raises(UnitsError, match="with --units mm the scan's face would be 0.1×"):
+        resolve_units(1.0, "mm")
+
+
+def test_too_few_landmarks_is_a_fit_error():
+    from sdvae_addon.fit.align import robust_similarity
+
+    pts = np.full((68, 3), np.nan)
+    pts[:4] = np.eye(4, 3)
+    with pytest.raises(FitError, match="only 4 of 68 landmarks are known"):
+        robust_similarity(np.random.default_rng(0).normal(size=(68, 3)), pts)
+
+
+# ---------------------------------------------------------------------------------------------- files
+def test_landmark_files_round_trip(tmp_path):
+    from sdvae_addon.fit.landmark_io import LANDMARK_NAMES, read_landmarks, write_landmarks
+
+    pts = np.random.default_rng(1).normal(size=(68, 3))
+    pts[5] = np.nan
+    np.savetxt(tmp_path / "a.txt", pts)
+    np.save(tmp_path / "a.npy", pts)
+    (tmp_path / "a.json").write_text(json.dumps([None if np.isnan(p).any() else p.tolist() for p in pts]))
+    write_landmarks(tmp_path / "named.json", pts)
+    named = json.loads((tmp_path / "named.json").read_text())
+    assert list(named)[30] == LANDMARK_NAMES[30] == "nose_bridge_4" and named[LANDMARK_NAMES[5]] is None
+    for name in ("a.txt", "a.npy", "a.json", "named.json"):
+        got = read_landmarks(tmp_path / name)
+        np.testing.assert_allclose(got, pts, rtol=1e-12, equal_nan=True)
+    (tmp_path / "partial.json").write_text(json.dumps({"nose_bridge_4": [1, 2, 3]}))
+    assert np.isfinite(read_landmarks(tmp_path / "partial.json")).all(axis=1).sum() == 1
+    np.savetxt(tmp_path / "short.txt", pts[:60])
+    with pytest.raises(InputFileError, match=r"expected 68 points .* got shape \(60, 3\)"):
+        read_landmarks(tmp_path / "short.txt")
+    (tmp_path / "bad.json").write_text(json.dumps({"nose": [1, 2, 3]}))
+    with pytest.raises(InputFileError, match="unknown landmark names"):
+        read_landmarks(tmp_path / "bad.json")
+
+
+def test_load_scan_formats_and_bad_files(tmp_path, synthetic):
+    import trimesh
+
+    from sdvae_addon.fit.mesh import clean_scan, load_scan
+
+    v, f = synthetic.scan.vertices, synthetic.scan.faces
+    mesh = trimesh.Trimesh(v, f, process=False)
+    for ext in ("obj", "ply", "stl", "glb"):
+        mesh.export(tmp_path / f"s.{ext}")
+        s = load_scan(tmp_path / f"s.{ext}")
+        assert s.faces is not None and len(s.faces) == len(f)
+        assert np.abs(np.sort(s.vertices, 0) - np.sort(v, 0)).max() < 1e-3 * np.ptp(v)  # STL merges nothing
+    trimesh.PointCloud(v[:5000]).export(tmp_path / "cloud.ply")
+    cloud = load_scan(tmp_path / "cloud.ply")
+    assert cloud.is_point_cloud and len(cloud.vertices) == 5000
+    (tmp_path / "empty.obj").write_text("# nothing\n")
+    with pytest.raises(InputFileError, match="has 0 usable points"):
+        load_scan(tmp_path / "empty.obj")
+    with pytest.raises(InputFileError, match="degenerate"):
+        clean_scan(np.outer(np.arange(500.0), [1, 2, 3]), None)
+    with pytest.raises(InputFileError, match="unsupported scan format '.fbx'"):
+        (tmp_path / "x.fbx").write_text("x")
+        load_scan(tmp_path / "x.fbx")
+    with pytest.raises(InputFileError, match="scan not found"):
+        load_scan(tmp_path / "missing.ply")
+    nan = v.copy()
+    nan[:10] = np.nan
+    s = clean_scan(nan, f)
+    assert len(s.vertices) <= len(v) - 10 and any("NaN" in n for n in s.notes)
+
+
+# ---------------------------------------------------------------------------------------------- geometry kernels
+def test_area_normals_match_a_loop_and_have_gradients():
+    import torch
+
+    from sdvae_addon.fit.shape import area_normals
+
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(12, 3))
+    tris = np.array([rng.choice(12, 3, replace=False) for _ in range(20)])
+    want = np.zeros((12, 3))
+    for a, b, c in tris:
+        n = np.cross(x[b] - x[a], x[c] - x[a])
+        for k in (a, b, c):
+            want[k] += n
+    want /= np.linalg.norm(want, axis=1, keepdims=True)
+    xt = torch.tensor(x, requires_grad=True)
+    torch.testing.assert_close(area_normals(xt, tris), torch.tensor(want))
+    assert torch.autograd.gradcheck(lambda y: area_normals(y, tris), (xt,))
+
+
+def test_cast_rays_hit_a_sphere_at_the_analytic_distance():
+    import trimesh
+
+    from sdvae_addon.fit.extract import ScanGeometry, cast_rays
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=10.0)
+    geom = ScanGeometry.build(np.asarray(sphere.vertices), np.asarray(sphere.faces))
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    offset = rng.uniform(-0.5, 0.5, 500)
+    hits = cast_rays(geom, d * (10.0 + offset[:, None]), d, max_t=1.0)
+    # The facets lie inside the sphere by at most the sagitta (edge 0.3 -> 0.001): t = -offset within that.
+    np.testing.assert_allclose(hits.t, -offset, atol=2e-3)
+    assert (hits.cos > 0.999).all()  # hit from outside along the outward normal
+    far = cast_rays(geom, d * 12.0, d, max_t=1.0)
+    assert np.isnan(far.t).all()
+
+
+# ---------------------------------------------------------------------------------------------- stages
+def test_extraction_recovers_the_map_and_masks_the_hole(ict_model, generator, synthetic):
+    from scipy import ndimage
+
+    from sdvae_addon.fit.extract import ScanGeometry, extract_detail, texel_sampler
+
+    syn = synthetic
+    geom = ScanGeometry.build(syn.scan.vertices, syn.scan.faces)
+    face = generator.anatomy.face_mask
+    ex = extract_detail(texel_sampler(ict_model, 256, 1), syn.base_cm, syn.similarity, 1.0, geom, face)
+    visible = ex.mask & (face > 0.5) & ~syn.missing
+    zero = np.sqrt(np.mean(syn.map_mm[visible] ** 2))
+    err = np.sqrt(np.mean((ex.map_mm - syn.map_mm)[visible] ** 2))
+    assert err < 0.85 * zero  # scanner noise (0.02-0.05 mm a vertex) is in the extracted map
+    assert np.corrcoef(ex.map_mm[visible], syn.map_mm[visible])[0, 1] > 0.6
+    hole = ndimage.binary_erosion(syn.missing, iterations=2) & (face > 0.5)
+    assert hole.sum() > 500 and not (ex.mask & hole).any()  # nothing measured where the scan has no surface
+    assert ex.coverage > 0.7
+
+
+def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthetic):
+    """A synthetic scan in mm with inverted normals: pose, surface, unit, details and the files written."""
+    from sdvae_addon.detail import mapio
+    from sdvae_addon.fit.mesh import Scan
+    from sdvae_addon.fit.scan import fit_scan, write_fit
+    from sdvae_addon.fit.shape import limit_vertices
+
+    syn = synthetic
+    inverted = Scan(syn.scan.vertices, syn.scan.faces[:, ::-1].copy(), "inverted")
+    stages = []
+    fit = fit_scan(inverted, landmarks=syn.landmarks, face_model=ict_model, detail_model=detail_model,
+                   config=quick_config(), progress=lambda s, f: stages.append((s, f)))  # fmt: skip
+    assert fit.units == "mm" and fit.report["units_guessed"]
+    assert any("normals point inwards" in w for w in fit.warnings)
+    assert rotation_error_deg(fit.similarity.rotation, syn.similarity.rotation) < 0.4
+    true_v = syn.similarity.apply(limit_vertices(ict_model, syn.identity, syn.expression))
+    fit_v = fit.similarity.apply(limit_vertices(ict_model, fit.identity, fit.expression))
+    assert np.sqrt(((true_v - fit_v) ** 2).sum(1).mean()) < 0.35  # mm: the mean face is ~3 mm off
+    assert np.sqrt(((true_v - syn.similarity.apply(limit_vertices(ict_model, 0 * fit.identity,
+                                                                   0 * fit.expression))) ** 2).sum(1).mean()) > 1.5  # fmt: skip
+    d = fit.report["scan_to_surface_mm"]
+    assert d["before_details"]["median"] < 0.15 and d["after_details"]["median"] <= d["before_details"]["median"]
+    assert 0.7 < fit.report["coverage"] < 1.0 and not (fit.mask & syn.missing).sum() > 0.02 * syn.missing.sum()
+    assert stages[-1][1] == pytest.approx(1.0) and [f for _, f in stages] == sorted(f for _, f in stages)
+    paths = write_fit(fit, tmp_path / "out")
+    np.testing.assert_array_equal(mapio.read_map(paths["fitted_map"]), fit.fitted_map_mm)
+    params = json.loads(paths["params"].read_text())
+    assert params["units"] == "mm" and len(params["identity"]) == 100 and len(params["expression"]) == 53
+    obj_vertices = sum(1 for line in paths["mesh"].open() if line.startswith("v "))
+    assert obj_vertices == len(fit.mesh_vertices)
+
+
+def test_point_cloud_fit_subsamples_and_uses_point_to_point(ict_model, detail_model, synthetic):
+    from sdvae_addon.fit.mesh import clean_scan
+    from sdvae_addon.fit.scan import fit_scan
+
+    syn = synthetic
+    cloud = clean_scan(syn.scan.vertices, None, name="cloud")
+    fit = fit_scan(cloud, landmarks=syn.landmarks, face_model=ict_model, detail_model=detail_model,
+                   config=quick_config(max_points=30_000))  # fmt: skip
+    assert fit.report["point_cloud"]
+    assert any("30,000-point subsample" in w for w in fit.warnings)
+    assert rotation_error_deg(fit.similarity.rotation, syn.similarity.rotation) < 0.6
+    assert fit.report["coverage"] > 0.6
+
+
+def test_fit_errors_name_the_fix(ict_model, detail_model, synthetic, monkeypatch):
+    from sdvae_addon.fit.scan import fit_scan
+
+    syn = synthetic
+    kw = dict(face_model=ict_model, detail_model=detail_model, config=quick_config())
+    monkeypatch.setitem(sys.modules, "sdvae_addon.fit.landmarks", None)  # no automatic detection installed
+    with pytest.raises(FitError, match="give a file of the 68 Multi-PIE landmarks .* --landmarks FILE"):
+        fit_scan(syn.scan, **kw)
+    far = syn.landmarks.copy()
+    far[:34] += 500.0  # half of them half a metre off: not a face that matches the scan
+    with pytest.raises(FitError, match="landmarks"):
+        fit_scan(syn.scan, landmarks=far, **kw)
+    with pytest.raises(FitCancelled, match="cancelled"):
+        fit_scan(syn.scan, landmarks=syn.landmarks, cancel=lambda: True, **kw)
+    with pytest.raises(UnitsError, match="with --units m"):
+        fit_scan(syn.scan, landmarks=syn.landmarks, units="m", **kw)
+
+
+def test_cli_fit_scan_reports_a_missing_file(tmp_path, capsys):
+    from sdvae_addon.cli import main
+
+    assert main(["fit-scan", str(tmp_path / "none.ply"), "--out", str(tmp_path / "o")]) == 2
+    assert "error: scan not found" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.skipif(not LPS.exists(), reason="../shared/assets/scans/LeePerrySmith not available")
+def test_lee_perry_smith_end_to_end(ict_model, detail_model):
+    """The real scan (no unit: 'face'), landmarks from tests/data: the details bring the surface closer."""
+    from sdvae_addon.fit.landmark_io import read_landmarks
+    from sdvae_addon.fit.scan import fit_scan, load_scan
+
+    scan = load_scan(LPS)
+    with pytest.raises(UnitsError, match="cannot guess"):
+        fit_scan(scan, landmarks=read_landmarks(LPS_LANDMARKS), face_model=ict_model, detail_model=detail_model,
+                 config=quick_config())  # fmt: skip
+    fit = fit_scan(scan, landmarks=read_landmarks(LPS_LANDMARKS), units="face", face_model=ict_model,
+                   detail_model=detail_model, config=quick_config())  # fmt: skip
+    r = fit.report
+    assert r["landmarks_used"] >= 60 and r["coverage"] > 0.9
+    assert 40 < fit.mm_per_unit < 65  # the README of the assets: 1 unit is about 4.7 cm
+    d = r["scan_to_surface_mm"]
+    assert d["points"] > 2000 and d["before_details"]["median"] < 1.0
+    assert d["after_details"]["median"] < d["before_details"]["median"]
+    assert d["after_details"]["p90"] < d["before_details"]["p90"]
