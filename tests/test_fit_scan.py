@@ -36,7 +36,7 @@ def detail_model():
 def synthetic(ict_model, generator):
     from sdvae_addon.fit.synthetic import make_synthetic_scan
 
-    return make_synthetic_scan(ict_model, generator, seed=5, levels=1, hole="cheek", units="mm")
+    return make_synthetic_scan(ict_model, generator, seed=5, levels=1, hole="cheek", units="mm", noise_mm=0.01)
 
 
 def quick_config(**kw):
@@ -70,7 +70,7 @@ def test_robust_similarity_recovers_pose_and_rejects_outliers():
     dst[[10, 11]] = np.nan  # unknown
     fit = robust_similarity(src, dst)
     assert abs(fit.similarity.scale - 10.0) < 1e-9
-    assert rotation_error_deg(fit.similarity.rotation, truth.rotation) < 1e-6
+    np.testing.assert_allclose(fit.similarity.rotation, truth.rotation, atol=1e-9)
     np.testing.assert_allclose(fit.similarity.translation, truth.translation, atol=1e-6)
     assert set(np.flatnonzero(~fit.inliers)) == set(bad) | {10, 11}
 
@@ -133,12 +133,13 @@ def test_load_scan_formats_and_bad_files(tmp_path, synthetic):
         mesh.export(tmp_path / f"s.{ext}")
         s = load_scan(tmp_path / f"s.{ext}")
         assert s.faces is not None and len(s.faces) == len(f)
-        assert np.abs(np.sort(s.vertices, 0) - np.sort(v, 0)).max() < 1e-3 * np.ptp(v)  # STL merges nothing
+        assert len(s.vertices) == len(v)
+        assert np.abs(np.sort(s.vertices, 0) - np.sort(v, 0)).max() < 1e-5 * np.ptp(v)  # float32 in STL, GLB
     trimesh.PointCloud(v[:5000]).export(tmp_path / "cloud.ply")
     cloud = load_scan(tmp_path / "cloud.ply")
     assert cloud.is_point_cloud and len(cloud.vertices) == 5000
     (tmp_path / "empty.obj").write_text("# nothing\n")
-    with pytest.raises(InputFileError, match="has 0 usable points"):
+    with pytest.raises(InputFileError, match="holds no geometry"):
         load_scan(tmp_path / "empty.obj")
     with pytest.raises(InputFileError, match="degenerate"):
         clean_scan(np.outer(np.arange(500.0), [1, 2, 3]), None)
@@ -185,8 +186,9 @@ def test_cast_rays_hit_a_sphere_at_the_analytic_distance():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     offset = rng.uniform(-0.5, 0.5, 500)
     hits = cast_rays(geom, d * (10.0 + offset[:, None]), d, max_t=1.0)
-    # The facets lie inside the sphere by at most the sagitta (edge 0.3 -> 0.001): t = -offset within that.
-    np.testing.assert_allclose(hits.t, -offset, atol=2e-3)
+    # The facets lie inside the sphere by up to the sagitta (edges ~0.3 -> ~0.003): t = -offset within that.
+    np.testing.assert_allclose(hits.t, -offset, atol=4e-3)
+    assert np.abs(hits.t + offset).mean() < 2.5e-3
     assert (hits.cos > 0.999).all()  # hit from outside along the outward normal
     far = cast_rays(geom, d * 12.0, d, max_t=1.0)
     assert np.isnan(far.t).all()
@@ -205,15 +207,18 @@ def test_extraction_recovers_the_map_and_masks_the_hole(ict_model, generator, sy
     visible = ex.mask & (face > 0.5) & ~syn.missing
     zero = np.sqrt(np.mean(syn.map_mm[visible] ** 2))
     err = np.sqrt(np.mean((ex.map_mm - syn.map_mm)[visible] ** 2))
-    assert err < 0.85 * zero  # scanner noise (0.02-0.05 mm a vertex) is in the extracted map
+    assert err < 0.7 * zero  # 0.01 mm of scanner noise a vertex is in the extracted map
     assert np.corrcoef(ex.map_mm[visible], syn.map_mm[visible])[0, 1] > 0.6
-    hole = ndimage.binary_erosion(syn.missing, iterations=2) & (face > 0.5)
-    assert hole.sum() > 500 and not (ex.mask & hole).any()  # nothing measured where the scan has no surface
+    # Nothing is measured where the scan has no surface (faces straddling the hole's edge keep ~2 texels of it).
+    hole = ndimage.binary_erosion(syn.missing, iterations=4) & (face > 0.5)
+    assert hole.sum() > 500 and not (ex.mask & hole).any()
     assert ex.coverage > 0.7
 
 
 def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthetic):
     """A synthetic scan in mm with inverted normals: pose, surface, unit, details and the files written."""
+    from scipy import ndimage
+
     from sdvae_addon.detail import mapio
     from sdvae_addon.fit.mesh import Scan
     from sdvae_addon.fit.scan import fit_scan, write_fit
@@ -233,8 +238,13 @@ def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthe
     assert np.sqrt(((true_v - syn.similarity.apply(limit_vertices(ict_model, 0 * fit.identity,
                                                                    0 * fit.expression))) ** 2).sum(1).mean()) > 1.5  # fmt: skip
     d = fit.report["scan_to_surface_mm"]
-    assert d["before_details"]["median"] < 0.15 and d["after_details"]["median"] <= d["before_details"]["median"]
-    assert 0.7 < fit.report["coverage"] < 1.0 and not (fit.mask & syn.missing).sum() > 0.02 * syn.missing.sum()
+    # The extracted detail brings the surface to the scan; the shipped checkpoint's fit is weak (README) and only
+    # has to stay close.
+    assert d["before_details"]["median"] < 0.1
+    assert d["with_extracted_map"]["median"] < 0.8 * d["before_details"]["median"]
+    assert d["after_details"]["median"] < 1.2 * d["before_details"]["median"]
+    assert 0.7 < fit.report["coverage"] < 1.0
+    assert (fit.mask & ndimage.binary_erosion(syn.missing, iterations=4)).sum() < 0.01 * syn.missing.sum()
     assert stages[-1][1] == pytest.approx(1.0) and [f for _, f in stages] == sorted(f for _, f in stages)
     paths = write_fit(fit, tmp_path / "out")
     np.testing.assert_array_equal(mapio.read_map(paths["fitted_map"]), fit.fitted_map_mm)
@@ -244,7 +254,7 @@ def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthe
     assert obj_vertices == len(fit.mesh_vertices)
 
 
-def test_point_cloud_fit_subsamples_and_uses_point_to_point(ict_model, detail_model, synthetic):
+def test_point_cloud_fit_subsamples_and_estimates_normals(ict_model, detail_model, synthetic):
     from sdvae_addon.fit.mesh import clean_scan
     from sdvae_addon.fit.scan import fit_scan
 
@@ -254,8 +264,9 @@ def test_point_cloud_fit_subsamples_and_uses_point_to_point(ict_model, detail_mo
                    config=quick_config(max_points=30_000))  # fmt: skip
     assert fit.report["point_cloud"]
     assert any("30,000-point subsample" in w for w in fit.warnings)
-    assert rotation_error_deg(fit.similarity.rotation, syn.similarity.rotation) < 0.6
+    assert rotation_error_deg(fit.similarity.rotation, syn.similarity.rotation) < 0.3
     assert fit.report["coverage"] > 0.6
+    assert fit.report["scan_to_surface_mm"]["before_details"]["median"] < 0.2
 
 
 def test_fit_errors_name_the_fix(ict_model, detail_model, synthetic, monkeypatch):

@@ -72,6 +72,8 @@ def load_scan(path, units: str = "auto") -> Scan:
         loaded = trimesh.load(str(p), process=False)
     except Exception as e:  # trimesh raises many types for a broken file; the message says which file and why
         raise InputFileError(f"cannot read scan {p}: {type(e).__name__}: {e}; check that the file is complete") from e
+    if p.suffix.lower() == ".stl" and isinstance(loaded, trimesh.Trimesh):
+        loaded.merge_vertices()  # STL stores three corners per triangle: weld them back into a mesh
     vertices, faces = _flatten(loaded, p)
     return clean_scan(vertices, faces, name=p.stem, units=units)
 

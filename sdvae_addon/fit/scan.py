@@ -23,7 +23,8 @@ from .align import UNITS_PER_CM, Similarity, resolve_units, robust_similarity, u
 from .detail_fit import DetailConfig, DetailFit, fit_sdvae
 from .extract import ExtractConfig, Extraction, ScanGeometry, extract_detail, texel_sampler
 from .landmark_io import check_landmarks
-from .mesh import MAX_POINTS, Scan, boundary_vertices, check_units, load_scan, subsample, vertex_normals
+from .mesh import (MAX_POINTS, Scan, boundary_vertices, check_units, load_scan, point_cloud_normals, subsample,
+                   vertex_normals)  # fmt: skip
 from .shape import FitRegion, ScanTarget, ShapeConfig, area_normals, fit_shape
 
 __all__ = ["Scan", "ScanFit", "FitConfig", "load_scan", "fit_scan", "write_fit"]
@@ -190,7 +191,7 @@ def fit_scan(
         detail = clock.stage(f"detail {r + 1}/{cfg.rounds}", fit_sdvae, dm, extraction.map_mm, extraction.mask,
                              shape.expression, cfg.detail, start=detail)  # fmt: skip
     fitted_map = (detail.map_mm * face_mask).astype(np.float32)
-    surf = clock.stage("compose", _compose, model, shape, fitted_map, cfg.output_levels)
+    surf = clock.stage("compose", _compose, model, shape, fitted_map, cfg.output_levels, extraction.map_mm)
     dist = _distances(scan, geom, surf, units_info.mm_per_unit, cfg.distance_points, size)
     clock.times["total"] = time.perf_counter() - t_start
     report = {
@@ -260,32 +261,35 @@ def _target(scan: Scan, init: Similarity, model, region: FitRegion, cfg: FitConf
             "landmarks do not match the scan (another order, another space or unit?); check the landmarks file"
         )
     keep = crop[subsample(pts[crop], cfg.max_points, seed=2)] if len(crop) > cfg.max_points else crop
-    normals = border = None
     flip = False
+    import torch
+
+    mn = area_normals(torch.as_tensor(neutral), region.triangles).numpy()
     if scan.faces is not None:
         n = vertex_normals(scan.vertices, scan.faces) @ init.rotation  # into the model frame
-        import torch
-
-        mn = area_normals(torch.as_tensor(neutral), region.triangles).numpy()
         agree = np.median((n[crop] * mn[near[crop]]).sum(-1))
         flip = bool(agree < 0)
         normals = -n[keep] if flip else n[keep]
         border = boundary_vertices(scan.faces, len(scan.vertices))[keep]
-    else:
+    else:  # a cloud: normals from each point's neighbours, turned towards the placed face model's
+        normals = point_cloud_normals(pts[keep])
+        normals *= np.sign((normals * mn[near[keep]]).sum(-1) + 1e-12)[:, None]
         border = np.zeros(len(keep), bool)
     p = pts[keep]
     sample = subsample(p, cfg.shape.scan_points, seed=3)
     return ScanTarget(p, normals, border, cKDTree(p), sample), flip
 
 
-def _compose(model, shape, map_mm: np.ndarray, levels: int) -> dict:
+def _compose(model, shape, map_mm: np.ndarray, levels: int, extracted_mm: np.ndarray) -> dict:
     from ..detail.compose import compose_detail
 
     verts = np.asarray(model.vertices(shape.identity.astype(np.float32), shape.expression.astype(np.float32)))
     sub = _subdivision(model, levels)
     out = compose_detail(verts, model.topology, map_mm, model.skin_mask(), subdivision=sub)
     to_scan = shape.similarity
+    ex = compose_detail(verts, model.topology, extracted_mm, model.skin_mask(), subdivision=sub)
     return {
+        "extracted": to_scan.apply(np.asarray(ex.vertices_cm, np.float64)),
         "base": to_scan.apply(np.asarray(out.base_vertices_cm, np.float64)),
         "detailed": to_scan.apply(np.asarray(out.vertices_cm, np.float64)).astype(np.float32),
         "normals": np.asarray(out.normals, np.float64) @ to_scan.rotation.T,
@@ -308,7 +312,8 @@ def _subdivision(model, levels: int):
 
 
 def _distances(scan: Scan, geom: ScanGeometry, surf: dict, mm_per_unit: float, count: int, size: int) -> dict:
-    """Scan-to-surface distance (mm) of scan points over the face's unit-tile skin, before and after details:
+    """Scan-to-surface distance (mm) of scan points over the face's unit-tile skin: the large-scale surface, with
+    the fitted details, and with the extracted map itself (the scan's own detail, where it was measured);
     point-to-plane to the nearest vertex of the dense subdivided surface."""
     from scipy.spatial import cKDTree
 
@@ -320,7 +325,9 @@ def _distances(scan: Scan, geom: ScanGeometry, surf: dict, mm_per_unit: float, c
     spacing_mm = geom.spacing * mm_per_unit
     keep = on_face[j] & (d * mm_per_unit < max(5.0, 3 * spacing_mm))
     out = {"points": int(keep.sum())}
-    for name, verts in (("before_details", base), ("after_details", surf["detailed"].astype(np.float64))):
+    meshes = (("before_details", base), ("after_details", surf["detailed"].astype(np.float64)),
+              ("with_extracted_map", surf["extracted"]))  # fmt: skip
+    for name, verts in meshes:
         dd, jj = cKDTree(verts).query(q[keep])
         r = np.abs(((q[keep] - verts[jj]) * surf["normals"][jj]).sum(-1)) * mm_per_unit
         out[name] = {"median": float(np.median(r)), "p90": float(np.percentile(r, 90)),

@@ -6,8 +6,10 @@ Energy (lengths in model cm; the scan is first mapped into the model's frame by 
   + w_icp · (mean r_m→s² + mean r_s→m²)                  trimmed, normal-compatible ICP, both directions
   + λ_id |identity|² + λ_exp |expression|² + λ_box Σ (max(0, −e)² + max(0, e − 1)²)   priors and bounds
   [+ λ_couple |expression − detail code|²]               tying rounds of the alternation to the detail fit
-Mesh scans use point-to-plane residuals (model→scan along the scan's normal, scan→model along the model's
-area-weighted normal, differentiable); point clouds use point-to-point. Correspondences come from scipy cKDTree
+Residuals are point-to-plane (model→scan along the scan's normal, scan→model along the model's area-weighted
+normal, differentiable). A point cloud's normals are estimated from its points' neighbours: plain point-to-point
+ICP (`ScanTarget.normals` None, still supported) converged to 1.4-2 mm of surface error on synthetic clouds where
+point-to-plane reaches the mesh's 0.15 mm. Correspondences come from scipy cKDTree
 nearest neighbours, refreshed every outer iteration; pairs on a border (the scan's holes, the face area's edge,
 eyes and mouth) or facing away from each other are dropped, and the farthest are trimmed.
 """
