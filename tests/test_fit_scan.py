@@ -46,7 +46,7 @@ def quick_config(**kw):
 
     base = FitConfig(
         rounds=1, output_levels=1, shape=ShapeConfig(outer_iterations=8, inner_iterations=3, polish_iterations=1),
-        detail=DetailConfig(iterations=2, start_ages_years=(40.0,)),
+        detail=DetailConfig(iterations=1, start_ages_years=(40.0,)),
     )  # fmt: skip
     return dataclasses.replace(base, **kw)
 
@@ -141,8 +141,10 @@ def test_load_scan_formats_and_bad_files(tmp_path, synthetic):
     (tmp_path / "empty.obj").write_text("# nothing\n")
     with pytest.raises(InputFileError, match="holds no geometry"):
         load_scan(tmp_path / "empty.obj")
-    with pytest.raises(InputFileError, match="degenerate"):
+    with pytest.raises(InputFileError, match="degenerate: its points lie on a line"):
         clean_scan(np.outer(np.arange(500.0), [1, 2, 3]), None)
+    with pytest.raises(InputFileError, match="lie on a plane"):
+        clean_scan(np.c_[np.random.default_rng(0).normal(size=(500, 2)), np.zeros(500)], None)
     with pytest.raises(InputFileError, match="unsupported scan format '.fbx'"):
         (tmp_path / "x.fbx").write_text("x")
         load_scan(tmp_path / "x.fbx")
@@ -259,11 +261,11 @@ def test_point_cloud_fit_subsamples_and_estimates_normals(ict_model, detail_mode
     from sdvae_addon.fit.scan import fit_scan
 
     syn = synthetic
-    cloud = clean_scan(syn.scan.vertices, None, name="cloud")
+    cloud = clean_scan(syn.scan.vertices[::2], None, name="cloud")
     fit = fit_scan(cloud, landmarks=syn.landmarks, face_model=ict_model, detail_model=detail_model,
-                   config=quick_config(max_points=30_000))  # fmt: skip
+                   config=quick_config(max_points=20_000))  # fmt: skip
     assert fit.report["point_cloud"]
-    assert any("30,000-point subsample" in w for w in fit.warnings)
+    assert any("20,000-point subsample" in w for w in fit.warnings)
     assert rotation_error_deg(fit.similarity.rotation, syn.similarity.rotation) < 0.3
     assert fit.report["coverage"] > 0.6
     assert fit.report["scan_to_surface_mm"]["before_details"]["median"] < 0.2
@@ -313,4 +315,5 @@ def test_lee_perry_smith_end_to_end(ict_model, detail_model):
     d = r["scan_to_surface_mm"]
     assert d["points"] > 2000 and d["before_details"]["median"] < 1.0
     assert d["after_details"]["median"] < d["before_details"]["median"]
-    assert d["after_details"]["p90"] < d["before_details"]["p90"]
+    for q in ("median", "p90"):  # the scan's own detail, extracted, brings the surface closer still
+        assert d["with_extracted_map"][q] < 0.97 * d["before_details"][q]

@@ -146,12 +146,12 @@ def clean_scan(vertices, faces=None, name: str = "scan", units: str = "auto") ->
         raise InputFileError(
             f"scan {name} has {len(v)} usable points; a face needs at least {MIN_POINTS}: export the full mesh"
         )
-    extent = np.ptp(v, axis=0)
-    flat = np.sort(extent)
-    if flat[-1] <= 0 or flat[1] < 1e-6 * flat[-1]:
+    sv = np.linalg.svd(v[:: max(1, len(v) // 20000)] - v.mean(axis=0), compute_uv=False)
+    if sv[0] <= 0 or sv[2] < 1e-3 * sv[0]:
+        shape = "a point" if sv[0] <= 0 else "a line" if sv[1] < 1e-6 * sv[0] else "a plane"
         raise InputFileError(
-            f"scan {name} is degenerate (extent {extent.tolist()}: all points on a line or a point); a face scan "
-            "is a 3D surface"
+            f"scan {name} is degenerate: its points lie on {shape} (principal extents {sv.round(6).tolist()}); "
+            "a face scan is a curved 3D surface: check the export"
         )
     for n in notes:
         log.info("%s: %s", name, n)

@@ -194,6 +194,8 @@ def fit_scan(
     surf = clock.stage("compose", _compose, model, shape, fitted_map, cfg.output_levels, extraction.map_mm)
     dist = _distances(scan, geom, surf, units_info.mm_per_unit, cfg.distance_points, size)
     clock.times["total"] = time.perf_counter() - t_start
+    if progress is not None:
+        progress("done", 1.0)
     report = {
         "scan": scan.name,
         "scan_vertices": int(len(scan.vertices)),
