@@ -237,8 +237,8 @@ def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthe
     true_v = syn.similarity.apply(limit_vertices(ict_model, syn.identity, syn.expression))
     fit_v = fit.similarity.apply(limit_vertices(ict_model, fit.identity, fit.expression))
     assert np.sqrt(((true_v - fit_v) ** 2).sum(1).mean()) < 0.35  # mm: the mean face is ~3 mm off
-    assert np.sqrt(((true_v - syn.similarity.apply(limit_vertices(ict_model, 0 * fit.identity,
-                                                                   0 * fit.expression))) ** 2).sum(1).mean()) > 1.5  # fmt: skip
+    mean_face = syn.similarity.apply(limit_vertices(ict_model, 0 * fit.identity, 0 * fit.expression))
+    assert np.sqrt(((true_v - mean_face) ** 2).sum(1).mean()) > 1.5
     d = fit.report["scan_to_surface_mm"]
     # The extracted detail brings the surface to the scan; the shipped checkpoint's fit is weak (README) and only
     # has to stay close.

@@ -70,7 +70,6 @@ def _printer():
 def add_parsers(sub, whole) -> None:
     """Register fit-scan and eval-fit on the CLI's subparsers (`whole` is cli._whole)."""
 
-
     p = sub.add_parser(
         "fit-scan",
         help="fit the face model and SDVAE to a 3D face scan (paper §4.1)",
@@ -105,4 +104,3 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--levels", type=whole(1), default=2, help="subdivision of the synthetic scans (default 2)")
     p.add_argument("--checkpoint", default="default", help="detail model")
     p.set_defaults(func=cmd_eval_fit)
-

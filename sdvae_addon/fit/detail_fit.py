@@ -110,7 +110,8 @@ def fit_pca(
     pca, target_mm: np.ndarray, mask: np.ndarray, train_maps: int, noise_mm: float = DetailConfig.noise_mm
 ) -> np.ndarray:
     """The same data term with a PCA basis (`model.baselines.PCABaseline`) and its Gaussian prior on the codes
-    (variance s_k² / (N − 1) per component, N = train_maps): a ridge solve. Returns the (H, W) map in mm (0 outside its mask)."""
+    (variance s_k² / (N − 1) per component, N = train_maps): a ridge solve. Returns the (H, W) map in mm (0
+    outside its mask)."""
     pix = np.flatnonzero(pca.mask.ravel()) if pca.mask is not None else np.arange(target_mm.size)
     sel = mask.ravel()[pix]
     comps = pca.components[:, sel].astype(np.float64)  # (Z, P_valid)

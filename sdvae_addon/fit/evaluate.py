@@ -85,8 +85,10 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
             "zero": {"visible": _rmse(0 * truth, truth, visible), "missing": _rmse(0 * truth, truth, missing)},
             "extracted": {"visible": _rmse(fit.extracted_map_mm, truth, visible), "missing": None},
             "pca128": {"visible": _rmse(pca_map, truth, visible), "missing": _rmse(pca_map, truth, missing)},
-            "sdvae": {"visible": _rmse(fit.fitted_map_mm, truth, visible),
-                      "missing": _rmse(fit.fitted_map_mm, truth, missing)},  # fmt: skip
+            "sdvae": {
+                "visible": _rmse(fit.fitted_map_mm, truth, visible),
+                "missing": _rmse(fit.fitted_map_mm, truth, missing),
+            },  # fmt: skip
         }
         # The edit test: other expressions and ages of the same person, against the generator's truth.
         completed = np.where(fit.mask, fit.extracted_map_mm, fit.fitted_map_mm)
@@ -125,8 +127,9 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
         pictures.append((truth, fit.extracted_map_mm, pca_map, fit.fitted_map_mm, fit.mask, syn.missing, hole))
         say(f"case {k} ({hole}, {syn.units}, {len(syn.scan.vertices):,} vertices): visible zero/extracted/PCA/SDVAE "
             + "/".join(f"{rows[m]['visible']:.4f}" for m in ("zero", "extracted", "pca128", "sdvae"))
-            + f" mm, missing zero/PCA/SDVAE " + "/".join(f"{rows[m]['missing']:.4f}" for m in ("zero", "pca128", "sdvae"))
-            + f" mm; edit unchanged/direct/residual " + "/".join(f"{case['edit_rmse_mm'][m]:.4f}"
+            + " mm, missing zero/PCA/SDVAE "
+            + "/".join(f"{rows[m]['missing']:.4f}" for m in ("zero", "pca128", "sdvae"))
+            + " mm; edit unchanged/direct/residual " + "/".join(f"{case['edit_rmse_mm'][m]:.4f}"
                                                                 for m in ("unchanged", "direct", "residual"))
             + f"; {fit.report['time_s']['total']:.0f} s")  # fmt: skip
     return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "cases": cases,
@@ -166,8 +169,8 @@ def write_report(report: dict, out: Path) -> list[Path]:
     pics = report["_pictures"]
     fig, axes = plt.subplots(len(pics), 5, figsize=(10, 2.1 * len(pics)), squeeze=False)
     titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "valid (white), hole (grey)")
-    for row, (truth, ex, pca_map, fitted, mask, missing, hole) in zip(axes, pics):
-        for ax, img, title in zip(row, (truth, ex, pca_map, fitted), titles):
+    for row, (truth, ex, pca_map, fitted, mask, missing, hole) in zip(axes, pics, strict=True):
+        for ax, img, title in zip(row[:4], (truth, ex, pca_map, fitted), titles[:4], strict=True):
             ax.imshow(img, origin="lower", cmap="RdBu_r", vmin=-0.12, vmax=0.12)
             ax.set_title(title, fontsize=8)
         row[4].imshow(mask * 1.0 + missing * 0.4, origin="lower", cmap="gray", vmin=0, vmax=1.4)

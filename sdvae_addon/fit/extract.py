@@ -222,7 +222,8 @@ def extract_detail(
     filled = np.where(mask, raw, 0.0).astype(np.float32)
     hp = highpass(filled, mask.astype(np.float32)) * face_mask
     face_texels = max(int((face_mask > 0.5).sum()), 1)
-    rejected = {"miss": int(miss.sum()), "far": int((far & ~miss).sum()), "grazing": int(grazing.sum()), "back_face": int(back.sum()),
+    rejected = {"miss": int(miss.sum()), "far": int((far & ~miss).sum()), "grazing": int(grazing.sum()),
+                "back_face": int(back.sum()),
                 "spike": int(spike.sum())}  # fmt: skip
     return Extraction(
         np.where(mask, hp, 0.0).astype(np.float32),

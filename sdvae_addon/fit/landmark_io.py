@@ -82,6 +82,6 @@ def write_landmarks(path, points) -> Path:
     from ..paths import atomic_write_text
 
     pts = check_landmarks(points)
-    data = {n: (None if np.isnan(p).any() else [float(x) for x in p]) for n, p in zip(LANDMARK_NAMES, pts)}
+    data = {n: (None if np.isnan(p).any() else [float(x) for x in p]) for n, p in zip(LANDMARK_NAMES, pts, strict=True)}
     atomic_write_text(path, json.dumps(data, indent=1) + "\n")
     return Path(path)

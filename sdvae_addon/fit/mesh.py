@@ -65,7 +65,9 @@ def load_scan(path, units: str = "auto") -> Scan:
     if not p.is_file():
         raise InputFileError(f"scan not found at {p}: give the path of an {'/'.join(FORMATS)} file")
     if p.suffix.lower() not in FORMATS:
-        raise InputFileError(f"{p.name}: unsupported scan format {p.suffix!r}; export it as one of {', '.join(FORMATS)}")
+        raise InputFileError(
+            f"{p.name}: unsupported scan format {p.suffix!r}; export it as one of {', '.join(FORMATS)}"
+        )
     import trimesh
 
     try:
@@ -94,7 +96,9 @@ def _flatten(loaded, p: Path) -> tuple[np.ndarray, np.ndarray | None]:
             raise InputFileError(f"scan {p} holds no geometry: export the mesh or point cloud itself")
         if all(f is not None for _, f in parts):
             offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
-            return np.concatenate([v for v, _ in parts]), np.concatenate([f + o for (_, f), o in zip(parts, offsets)])
+            return np.concatenate([v for v, _ in parts]), np.concatenate(
+                [f + o for (_, f), o in zip(parts, offsets, strict=True)]
+            )
         return np.concatenate([v for v, _ in parts]), None  # mixed meshes and clouds: use the points
     if isinstance(loaded, trimesh.Trimesh):
         return np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)

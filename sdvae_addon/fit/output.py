@@ -28,8 +28,8 @@ def params_dict(fit) -> dict:
     names = load_ict().expression_names
     return {
         "identity": [float(x) for x in fit.identity],
-        "expression": {n: float(v) for n, v in zip(names, fit.expression)},
-        "detail_expression": {n: float(v) for n, v in zip(names, fit.detail_expression)},
+        "expression": {n: float(v) for n, v in zip(names, fit.expression, strict=True)},
+        "detail_expression": {n: float(v) for n, v in zip(names, fit.detail_expression, strict=True)},
         "age_years": float(fit.age_years),
         "z_id": [float(x) for x in fit.z_id],
         "similarity": fit.similarity.to_dict(),

@@ -20,11 +20,19 @@ import numpy as np
 
 from ..errors import FitCancelled, FitError
 from .align import UNITS_PER_CM, Similarity, resolve_units, robust_similarity, umeyama
-from .detail_fit import DetailConfig, DetailFit, fit_sdvae
-from .extract import ExtractConfig, Extraction, ScanGeometry, extract_detail, texel_sampler
+from .detail_fit import DetailConfig, fit_sdvae
+from .extract import ExtractConfig, ScanGeometry, extract_detail, texel_sampler
 from .landmark_io import check_landmarks
-from .mesh import (MAX_POINTS, Scan, boundary_vertices, check_units, load_scan, point_cloud_normals, subsample,
-                   vertex_normals)  # fmt: skip
+from .mesh import (
+    MAX_POINTS,
+    Scan,
+    boundary_vertices,
+    check_units,
+    load_scan,
+    point_cloud_normals,
+    subsample,
+    vertex_normals,  # fmt: skip
+)
 from .shape import FitRegion, ScanTarget, ShapeConfig, area_normals, fit_shape
 
 __all__ = ["Scan", "ScanFit", "FitConfig", "load_scan", "fit_scan", "write_fit"]
@@ -171,12 +179,21 @@ def fit_scan(
     shape_cfg = dataclasses.replace(cfg.shape, free_scale=not units_info.metric)
     shape = detail = extraction = None
     for r in range(cfg.rounds):
-        scfg = shape_cfg if r == 0 else dataclasses.replace(  # warm-started: no coarse-to-fine prior again
-            shape_cfg, outer_iterations=cfg.refine_outer_iterations, rigid_iterations=0, prior_anneal=1.0,
-            polish_iterations=1)
+        scfg = (
+            shape_cfg
+            if r == 0
+            else dataclasses.replace(  # warm-started: no coarse-to-fine prior again
+                shape_cfg,
+                outer_iterations=cfg.refine_outer_iterations,
+                rigid_iterations=0,
+                prior_anneal=1.0,
+                polish_iterations=1,
+            )
+        )
         shape = clock.stage(
             f"shape {r + 1}/{cfg.rounds}", fit_shape, model, target, lm_model, inliers, init, scfg,
-            identity0=None if shape is None else shape.identity, expression0=None if shape is None else shape.expression,
+            identity0=None if shape is None else shape.identity,
+            expression0=None if shape is None else shape.expression,
             delta0=None if shape is None else shape.delta,
             couple_expression=None if detail is None else detail.expression, couple_weight=cfg.couple_weight,
         )  # fmt: skip

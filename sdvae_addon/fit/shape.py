@@ -120,8 +120,11 @@ def _stacked(basis) -> np.ndarray:
 def limit_vertices(model: FaceModel, identity, expression) -> np.ndarray:
     """(R, 3) cm: the face area's limit-surface vertices for coefficients."""
     neutral, ib, eb = limit_basis(model)
-    return neutral + np.tensordot(np.asarray(identity, np.float64), ib, 1) + np.tensordot(
-        np.asarray(expression, np.float64), eb, 1)
+    return (
+        neutral
+        + np.tensordot(np.asarray(identity, np.float64), ib, 1)
+        + np.tensordot(np.asarray(expression, np.float64), eb, 1)
+    )
 
 
 def area_normals(x, triangles):
@@ -250,7 +253,8 @@ def fit_shape(
         n_m2s = None if pairs.m2s_normals is None else torch.as_tensor(pairs.m2s_normals, dtype=dt)
         q_s2m = torch.as_tensor(pairs.s2m_points, dtype=dt)
 
-        def closure():
+        def closure(opt=opt if polish else None, pairs=pairs, q_m2s=q_m2s, n_m2s=n_m2s, q_s2m=q_s2m, w_lm=w_lm,
+                    anneal=anneal):  # fmt: skip
             opt.zero_grad()
             x = surface()
             e_lm = (lm_w * ((x[region.landmarks] - lm_target) ** 2).sum(-1)).sum()
@@ -277,7 +281,9 @@ def fit_shape(
             opt.step(closure)
         with torch.no_grad():
             x = surface()
-            stats["landmark_rms_mm"].append(float(10 * ((lm_w * ((x[region.landmarks] - lm_target) ** 2).sum(-1)).sum()).sqrt()))
+            stats["landmark_rms_mm"].append(
+                float(10 * ((lm_w * ((x[region.landmarks] - lm_target) ** 2).sum(-1)).sum()).sqrt())
+            )
         if step is not None:
             step((outer + 1) / config.outer_iterations)
     with torch.no_grad():
@@ -289,8 +295,22 @@ def fit_shape(
     return ShapeFit(init.compose(delta), ident, expr, delta, stats)
 
 
-def _gauss_newton(basis, pose, coeffs, pairs, nx, lm_target, lm_w, region, cfg, anneal, couple, couple_weight,
-                  free_scale: bool, rigid: bool):
+def _gauss_newton(
+    basis,
+    pose,
+    coeffs,
+    pairs,
+    nx,
+    lm_target,
+    lm_w,
+    region,
+    cfg,
+    anneal,
+    couple,
+    couple_weight,
+    free_scale: bool,
+    rigid: bool,
+):
     """One Gauss-Newton step of the fit's energy in the pose (rotation, translation, log-scale) and the
     coefficients (I + E) for fixed correspondences and normals; the expression is then clamped to [0, 1] and the
     rest solved again. Returns the new (scale, rotation, translation, coefficients)."""
@@ -328,7 +348,9 @@ def _gauss_newton(basis, pose, coeffs, pairs, nx, lm_target, lm_w, region, cfg, 
     lm_idx = np.flatnonzero(lm_w > 0)
     add(region.landmarks[lm_idx], None, lm_target[lm_idx], lm_w[lm_idx])
     a, b = np.concatenate(rows), np.concatenate(rhs)
-    reg = np.r_[np.full(7, 1e-9), anneal * np.r_[np.full(n_id, cfg.identity_prior), np.full(len(eb), cfg.expression_prior)]]
+    reg = np.r_[
+        np.full(7, 1e-9), anneal * np.r_[np.full(n_id, cfg.identity_prior), np.full(len(eb), cfg.expression_prior)]
+    ]
     # The priors act on the new coefficients c + dc: their gradient at c enters the right-hand side.
     prior_rhs = -reg * np.r_[np.zeros(7), coeffs]
     if couple is not None and couple_weight > 0:
