@@ -9,6 +9,7 @@ identity decoded at other expressions and ages against the generator's truth, be
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import time
 from pathlib import Path
@@ -168,7 +169,7 @@ def write_report(report: dict, out: Path) -> list[Path]:
     atomic_write_text(out, json.dumps(data, indent=1) + "\n")
     pics = report["_pictures"]
     fig, axes = plt.subplots(len(pics), 5, figsize=(10, 2.1 * len(pics)), squeeze=False)
-    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "valid (white), hole (grey)")
+    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "valid (light), hole (dark)")
     for row, (truth, ex, pca_map, fitted, mask, missing, hole) in zip(axes, pics, strict=True):
         for ax, img, title in zip(row[:4], (truth, ex, pca_map, fitted), titles[:4], strict=True):
             ax.imshow(img, origin="lower", cmap="RdBu_r", vmin=-0.12, vmax=0.12)
@@ -180,7 +181,11 @@ def write_report(report: dict, out: Path) -> list[Path]:
     fig.suptitle("eval-fit scan: detail maps (mm, ±0.12), forehead up", fontsize=9)
     fig.tight_layout()
     png = out.with_suffix(".png")
-    with atomic_path(png) as tmp:
-        fig.savefig(tmp, dpi=80)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=80)
     plt.close(fig)
+    from PIL import Image
+
+    with atomic_path(png) as tmp:  # 64 colours: a quarter of the size, the maps read the same
+        Image.open(buf).convert("RGB").quantize(colors=64).save(tmp, optimize=True)
     return [out, png]
