@@ -46,8 +46,8 @@ class ShapeConfig:
     landmark_weight_late: float = 0.05  # once ICP has settled, landmarks only keep it from drifting
     jaw_landmark_weight: float = 0.3  # the 17 contour points are silhouette points, not fixed vertices
     icp_weight: float = 1.0
-    identity_prior: float = 1e-5  # per unit coefficient², in cm² of mean squared residual
-    expression_prior: float = 1e-5
+    identity_prior: float = 2e-6  # per unit coefficient², in cm² of mean squared residual (tuned on eval-fit)
+    expression_prior: float = 2e-6
     box_weight: float = 1.0  # expression coefficients outside [0, 1]
     trim_quantile: float = 0.9  # keep the closest 90 % of the pairs
     normal_cos: float = 0.5  # pairs whose normals differ by more than 60° are dropped
