@@ -155,11 +155,11 @@ def fit_scan(
     from ..corpus.anatomy import uv_anatomy
     from ..facemodel.ict import load_ict
 
+    lm = clock.stage("landmarks", _landmarks, scan, landmarks)  # first: a missing file fails before any loading
     model = face_model or clock.stage("load", load_ict)
     dm = detail_model or clock.stage("load", DetailModel.load, checkpoint)
     size = dm.size
     face_mask = uv_anatomy(model, size).face_mask
-    lm = clock.stage("landmarks", _landmarks, scan, landmarks)
     region = FitRegion.of(model)
     unit = units if units != "auto" else scan.units
     init, units_info, inliers = _initial_similarity(model, lm, unit)
