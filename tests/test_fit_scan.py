@@ -250,6 +250,9 @@ def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthe
     assert stages[-1][1] == pytest.approx(1.0) and [f for _, f in stages] == sorted(f for _, f in stages)
     paths = write_fit(fit, tmp_path / "out")
     np.testing.assert_array_equal(mapio.read_map(paths["fitted_map"]), fit.fitted_map_mm)
+    completed = mapio.read_map(paths["completed_map"])
+    np.testing.assert_array_equal(completed[fit.mask], fit.extracted_map_mm[fit.mask])
+    np.testing.assert_array_equal(completed[~fit.mask], fit.fitted_map_mm[~fit.mask])
     params = json.loads(paths["params"].read_text())
     assert params["units"] == "mm" and len(params["identity"]) == 100 and len(params["expression"]) == 53
     obj_vertices = sum(1 for line in paths["mesh"].open() if line.startswith("v "))

@@ -92,7 +92,7 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
             },  # fmt: skip
         }
         # The edit test: other expressions and ages of the same person, against the generator's truth.
-        completed = np.where(fit.mask, fit.extracted_map_mm, fit.fitted_map_mm)
+        completed = fit.completed_map_mm
         source = dm.decode(fit.z_id, fit.detail_expression, fit.age_years) * gen.anatomy.face_mask
         edits = {"unchanged": [], "direct": [], "residual": []}
         targets = [(table[e], syn.age_years) for e in EDIT_EXPRESSIONS]

@@ -1,5 +1,5 @@
-"""What `fit-scan` writes: the detailed mesh (OBJ with UVs, in the scan's space and unit), the extracted and
-fitted maps (EXR, mm), the validity mask (PNG), parameters and report (JSON). Every file is written atomically."""
+"""What `fit-scan` writes: the detailed mesh (OBJ with UVs, in the scan's space and unit), the extracted, fitted
+and completed maps (EXR, mm), the validity mask (PNG), parameters and report (JSON). Every file is written atomically."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ FILES = {
     "mesh": "detailed.obj",
     "extracted_map": "extracted_map.exr",
     "fitted_map": "fitted_map.exr",
+    "completed_map": "completed_map.exr",
     "mask": "mask.png",
     "params": "params.json",
     "report": "report.json",
@@ -67,6 +68,7 @@ def write_outputs(fit, out_dir) -> dict:
     write_obj(paths["mesh"], fit.mesh_vertices, fit.mesh_topology)
     mapio.write_exr(paths["extracted_map"], fit.extracted_map_mm)
     mapio.write_exr(paths["fitted_map"], fit.fitted_map_mm)
+    mapio.write_exr(paths["completed_map"], fit.completed_map_mm)
     with atomic_path(paths["mask"]) as tmp:
         Image.fromarray((np.asarray(fit.mask)[::-1] * 255).astype(np.uint8)).save(tmp)  # top row first
     atomic_write_text(paths["params"], json.dumps(params_dict(fit), indent=1) + "\n")

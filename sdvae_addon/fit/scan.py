@@ -85,6 +85,12 @@ class ScanFit:
     warnings: tuple[str, ...] = ()
     scan_name: str = "scan"
 
+    @property
+    def completed_map_mm(self) -> np.ndarray:
+        """(H, W) the scan's own detail where it was measured, the fitted map elsewhere (what a residual edit
+        should start from: `DetailModel.edit(fit.completed_map_mm, fit.z_id, ...)`)."""
+        return np.where(self.mask, self.extracted_map_mm, self.fitted_map_mm).astype(np.float32)
+
 
 class _Clock:
     def __init__(self, progress, cancel, total: int):
