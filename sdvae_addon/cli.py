@@ -318,6 +318,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--fine-channels", type=int, metavar="N", help="decoder width of the 128² and 256² stages (8)")
     p.add_argument(
+        "--channels",
+        type=int,
+        nargs="+",
+        metavar="C",
+        help="encoder (and default decoder) widths per level, fine to coarse (default: 8 16 32 64 128 256)",
+    )
+    p.add_argument(
+        "--basis",
+        default="0",
+        metavar="K",
+        help="a linear path of K basis maps beside the convolutions, initialised from the training maps' PCA "
+        "(the untrained model is PCA-K); 'latent': K = --latent; 0 (default): none",
+    )
+    p.add_argument(
         "--stream",
         action="store_true",
         help="train on identities generated without end (the corpus' generator settings); --data still validates",

@@ -65,6 +65,12 @@ def test_eval_report(ict_model, tmp_path):
         == pytest.approx(float(np.sqrt(np.mean(np.square(x[:, mask].astype(np.float64))))), rel=1e-5)
     )
     assert set(r["noise_rmse_mm"]["mean map"].values()) == {r["rmse_test_mm"]["mean map"]["8"]}
+    # The ceiling: the expected map is closer to each capture than the structure alone, which is closer than zero
+    # (misalign 0: what is left is the capture's noise and re-recorded texture), on the same test maps.
+    ceil = r["ceiling_rmse_mm"]
+    assert ceil["identities"] == 1 and ceil["zero"] == pytest.approx(r["rmse_test_mm"]["zero"]["8"], rel=1e-5)
+    assert 0.0 < ceil["expected"] < ceil["structure"] < ceil["zero"]
+    assert "Ceiling on these captures" in (tmp_path / "report" / "eval.md").read_text()
     assert r["age"]["with"]["zero_rmse_mm"] > 0 and r["age"]["with"]["mean_map_rmse_mm"] > 0
     # Editing: the corpus' neutral capture is the source (it equals the generator's render of that capture within
     # float16); the residual edit at the source state is the source itself, so it scores exactly as unchanged

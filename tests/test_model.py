@@ -275,3 +275,51 @@ def test_two_process_ddp(tiny_corpus, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     loaded = checkpoint.load(tmp_path / "ddp")
     assert loaded.train_state["world_size"] == 2 and loaded.train_state["samples"] == 6 * 4 * 2
+
+
+def test_linear_path_starts_as_pca_and_survives_checkpoints(tmp_path):
+    """With a PCA-initialised basis the untrained SDVAE reconstructs exactly as PCA-K, its code is the whitened
+    PCA coordinates, and the basis (stored once, read by the encoder too) survives a checkpoint round trip."""
+    from sdvae_addon.model.baselines import PCABaseline
+    from sdvae_addon.model.net import init_from_pca
+
+    rng = np.random.default_rng(0)
+    n, k, size = 200, 6, 32
+    mask = np.zeros((size, size), bool)
+    mask[2:30, 3:29] = True
+    # Maps with a 6-dimensional structure plus a little noise.
+    basis_true = rng.normal(size=(k, size, size)) * mask
+    coords = rng.normal(size=(n, k)) * np.linspace(3, 1, k)
+    maps = (0.01 * np.einsum("nk,khw->nhw", coords, basis_true) + 0.001 * rng.normal(size=(n, size, size))) * mask
+    maps = maps.astype(np.float32)
+    pca = PCABaseline.fit(maps[:150], k, mask, solver="exact")
+    std = pca.singular_values_mm / np.sqrt(150 - 1)
+    cfg = ModelConfig(size=size, latent=k, basis=k)
+    torch.manual_seed(0)
+    net = SDVAE(cfg).eval()
+    init_from_pca(net, pca.mean_mm, pca.components, std, mask)
+    held = torch.from_numpy(maps[150:])
+    codes, ages = torch.zeros(50, cfg.expressions), torch.zeros(50)
+    with torch.no_grad():
+        mu, logvar = net.encode(held)
+        recon = net.decode(mu, codes, ages)[:, 0].numpy()
+    want = pca.reconstruct(maps[150:])
+    np.testing.assert_allclose(recon[:, mask], want[:, mask], atol=2e-5)
+    assert np.allclose(recon[:, ~mask], 0.0, atol=1e-6)
+    # Whitened: unit variance per coordinate on held-out maps (within sampling error), small posterior variance.
+    assert np.allclose(mu.numpy().std(0), 1.0, atol=0.25) and float(logvar.mean()) == pytest.approx(-4.0)
+    # 0.001 mm of noise is what is left: far below the maps' own RMS.
+    err = float(np.sqrt(np.mean((recon - maps[150:])[:, mask] ** 2)))
+    assert err < 0.0015 < 0.01 < float(np.sqrt(np.mean(maps[150:][:, mask] ** 2)))
+
+    path = checkpoint.save(tmp_path / "b.safetensors", net, train_state={"step": 0})
+    loaded = checkpoint.load(path).model.eval()
+    assert loaded.config.basis == k and loaded.encoder.basis is loaded.decoder.basis
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.encode(held)[0], mu, rtol=0, atol=1e-6)
+    # Configurations without a basis keep their old files: no "basis" key, and old dicts load as 0.
+    assert "basis" not in ModelConfig().to_dict() and ModelConfig.from_dict(ModelConfig().to_dict()).basis == 0
+    with pytest.raises(ShapeError, match="basis"):
+        ModelConfig(basis=-1)
+    with pytest.raises(ShapeError, match="components"):
+        init_from_pca(SDVAE(ModelConfig(size=size, latent=k, basis=k + 1)), pca.mean_mm, pca.components, std, mask)

@@ -12,7 +12,13 @@ def cmd_train(args) -> int:
     from ..model.net import ModelConfig
     from ..model.train import TrainConfig, train
 
-    mcfg = ModelConfig(size=args.size, latent=args.latent, decoder_channels=args.decoder_channels)
+    mcfg = ModelConfig(
+        size=args.size,
+        latent=args.latent,
+        decoder_channels=args.decoder_channels,
+        basis=args.latent if args.basis == "latent" else int(args.basis),
+        **({"channels": tuple(args.channels)} if args.channels else {}),
+    )
     if args.fine_channels is not None:
         mcfg = mcfg.with_fine_channels(args.fine_channels)
     tcfg = TrainConfig(

@@ -164,6 +164,35 @@ def baseline_scores(
     return out
 
 
+CEILING_IDENTITIES = 20  # test identities the ceiling is measured on (two renders per map)
+
+
+def ceiling_scores(corpus, gen, test_ids, mask, max_identities: int = CEILING_IDENTITIES) -> dict:
+    """How low a reconstruction RMSE can go on captured test maps: the generator's expected map for the map's own
+    person, expression and age (a predictor that knows the person exactly but not the capture's noise,
+    re-recorded texture and misregistration), and the same without the person's pores and moles (what a code of a
+    few hundred numbers could at best carry: the structure, not the position of every pore). RMSE against the
+    stored captures, over the first `max_identities` test identities, beside the zero predictor on those maps."""
+    import dataclasses
+
+    seed = int(corpus.meta["seed"])
+    sse = {"expected": 0.0, "structure": 0.0, "zero": 0.0}
+    texels = 0
+    for ident in np.asarray(test_ids)[:max_identities]:
+        person = gen.identity(seed, int(ident))
+        smooth = dataclasses.replace(person, pores=np.zeros_like(person.pores), moles=np.zeros_like(person.moles))
+        for row in corpus.indices(identity=int(ident)):
+            y = corpus.map(int(row)).astype(np.float64)[mask]
+            code, age = corpus.code[row].astype(np.float32), float(corpus.age[row])
+            sse["expected"] += float(np.square(gen.render(person, code, age)[mask] - y).sum())
+            sse["structure"] += float(np.square(gen.render(smooth, code, age)[mask] - y).sum())
+            sse["zero"] += float(np.square(y).sum())
+            texels += y.size
+    out = {k: float(np.sqrt(v / max(texels, 1))) for k, v in sse.items()}
+    out["identities"] = int(min(len(test_ids), max_identities))
+    return out
+
+
 def _generator(corpus, face_model):
     """The synthetic corpus' generator (ground truth at any state), or None for other corpora."""
     meta = corpus.meta or {}
@@ -255,6 +284,8 @@ def evaluate(
         report["age"]["with"] = age_scores(
             main.model, corpus, test_ids, mask, face_model, mean_map_mm=baselines.mean_map_mm
         )
+        if gen is not None:
+            report["ceiling_rmse_mm"] = ceiling_scores(corpus, gen, test_ids, mask)
     else:
         report["disentangle"] = {"with": disentanglement(main.model, corpus, test_ids, mask)}
         report["budget"]["sdvae"] = _budget(main)
@@ -312,6 +343,15 @@ def markdown(r: dict) -> str:
             vals = {int(z): v for z, v in vals.items()}
             cells = [f"{vals[z]:.4f}" if z in vals else "–" for z in sizes]
             lines.append(f"| {model} | " + " | ".join(cells) + " |")
+        c = r.get("ceiling_rmse_mm")
+        if c:
+            lines += [
+                "",
+                f"Ceiling on these captures ({c['identities']} test identities, zero predictor {c['zero']:.4f} mm): "
+                f"the generator's expected map of the map's own person, expression and age scores "
+                f"{c['expected']:.4f} mm (capture noise, re-recorded texture and misregistration are left), and "
+                f"without the person's pores and moles {c['structure']:.4f} mm (all a compact code could carry).",
+            ]
         sig = sorted({float(s) for m in r["noise_rmse_mm"].values() for s in m})
         lines += [
             "",

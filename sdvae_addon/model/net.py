@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -33,6 +34,11 @@ class ModelConfig:
     # The decoder's own widths, fine to coarse like `channels` (None: the same as the encoder's). A capacity knob:
     # the finest levels (128², 256²) cost most of the decoder's FLOPs.
     decoder_channels: tuple[int, ...] | None = None
+    # A linear path beside the convolutions: K fixed basis maps (the training maps' principal components, set by
+    # `init_from_pca`) whose coefficients the encoder reads off the map and the decoder computes from (z_id,
+    # expression, age). At initialisation the network is exactly PCA-K; training adds the conditional and
+    # nonlinear part. 0: none (checkpoints from before it).
+    basis: int = 0
 
     def __post_init__(self):
         if self.size < 16 or self.size & (self.size - 1):
@@ -51,6 +57,8 @@ class ModelConfig:
                 if levels <= len(self.channels)
                 else tuple(self.channels) + (self.channels[-1],) * (levels - len(self.channels)),
             )
+        if not 0 <= self.basis <= 1024:
+            raise ShapeError(f"basis must be in 0..1024, got {self.basis}")
         if self.decoder_channels is not None:
             dec = tuple(int(c) for c in self.decoder_channels)
             if any(c < 1 for c in dec):
@@ -78,6 +86,8 @@ class ModelConfig:
             del d["decoder_channels"]  # unchanged files for the default: checkpoints and ONNX metadata compare equal
         else:
             d["decoder_channels"] = list(self.decoder_channels)
+        if not self.basis:
+            del d["basis"]
         return d
 
     @classmethod
@@ -88,6 +98,7 @@ class ModelConfig:
             raise ShapeError(f"unknown model settings {sorted(unknown)}: the checkpoint is from a newer version")
         d = dict(d)
         d.setdefault("positional", False)  # checkpoints from before the positional maps
+        d.setdefault("basis", 0)  # checkpoints from before the linear path
         for key in ("channels", "decoder_channels"):
             if d.get(key) is not None:
                 d[key] = tuple(int(c) for c in d[key])
@@ -112,10 +123,21 @@ class Encoder(nn.Module):
         self.features = nn.Sequential(*layers)
         self.fc = nn.Linear(cin * cfg.bottleneck**2, 2 * cfg.latent)
         self.scale = cfg.map_scale_mm
+        if cfg.basis:
+            # The decoder's basis and its centre, shared (not stored twice: `SDVAE` ties them).
+            self.register_buffer("basis", torch.zeros(cfg.basis, cfg.size, cfg.size), persistent=False)
+            self.register_buffer("basis_mean", torch.zeros(1, 1, cfg.size, cfg.size), persistent=False)
+            self.project = nn.Linear(cfg.basis, cfg.latent, bias=False)
+        else:
+            self.project = None
 
     def forward(self, map_mm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.features(map_mm / self.scale)  # (B, C, 4, 4)
+        x = map_mm / self.scale
+        h = self.features(x)  # (B, C, 4, 4)
         mu, logvar = self.fc(h.flatten(1)).chunk(2, dim=1)
+        if self.project is not None:  # + the linear path: the map's coordinates on the basis
+            coords = (x - self.basis_mean).flatten(1) @ self.basis.flatten(1).T  # (B, K)
+            mu = mu + self.project(coords)
         return mu, logvar.clamp(-12.0, 8.0)
 
 
@@ -150,6 +172,12 @@ class Decoder(nn.Module):
         self.out = nn.Conv2d(cin, 1, 3, 1, 1)
         self.mean = nn.Parameter(torch.zeros(1, 1, res, res)) if cfg.positional else None
         self.scale = cfg.map_scale_mm
+        if cfg.basis:
+            self.register_buffer("basis", torch.zeros(cfg.basis, res, res))  # (K, H, W), unit-norm rows
+            self.register_buffer("basis_mean", torch.zeros(1, 1, res, res))  # the centre the encoder projects from
+            self.coef = nn.Linear(cond, cfg.basis)
+        else:
+            self.coef = None
 
     def forward(self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor) -> torch.Tensor:
         cond = torch.cat([expression, age_norm[:, None]], dim=1)  # (B, E + 1)
@@ -161,6 +189,9 @@ class Decoder(nn.Module):
         out = self.out(h)
         if self.mean is not None:
             out = out + self.mean
+        if self.coef is not None:
+            coef = self.coef(torch.cat([z_id, cond], dim=1))  # (B, K)
+            out = out + (coef @ self.basis.flatten(1)).view_as(out)
         return out * self.scale  # (B, 1, H, W) mm
 
 
@@ -210,6 +241,16 @@ class SDVAE(nn.Module):
         self.decoder = Decoder(cfg)
         self.d_exp = Discriminator(cfg.latent, cfg.expressions, cfg.disc_hidden)
         self.d_age = Discriminator(cfg.latent, 1, cfg.disc_hidden)
+        if cfg.basis:  # one basis: the encoder reads the decoder's buffers (stored once, loaded in place)
+            self.encoder.basis = self.decoder.basis
+            self.encoder.basis_mean = self.decoder.basis_mean
+
+    def _apply(self, fn, *args, **kwargs):  # .to() / .cuda() copy buffers per module: tie them again
+        out = super()._apply(fn, *args, **kwargs)
+        if self.config.basis:
+            self.encoder.basis = self.decoder.basis
+            self.encoder.basis_mean = self.decoder.basis_mean
+        return out
 
     def encode(self, map_mm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 1, H, W) or (B, H, W) mm -> (mu, logvar), (B, Z) each."""
@@ -237,3 +278,43 @@ class SDVAE(nn.Module):
         }
         target = mods[part] if part else self
         return sum(p.numel() for p in target.parameters())
+
+
+def init_from_pca(net: SDVAE, mean_mm, components, std_mm, mask, logvar: float = -4.0) -> None:
+    """Set the linear path from a PCA of training maps, so that the untrained network reconstructs exactly as
+    PCA-K does and its identity code is the whitened PCA coordinates (unit variance, as the KL prior expects).
+
+    Args: mean_mm (P,) and components (K, P) orthonormal rows over the texels where `mask` (H, W) is True; std_mm
+    (K,) the standard deviation of each coordinate over the training maps (singular value / sqrt(N - 1)).
+    The convolutional paths start silent (zero output layer and zero identity weights), `logvar` is the initial
+    posterior log-variance (small: the coordinates must survive the reparameterisation noise).
+    """
+    cfg = net.config
+    K = cfg.basis
+    components = np.asarray(components, np.float32)
+    if components.shape[0] != K:
+        raise ShapeError(f"the network has a {K}-map basis, the PCA {components.shape[0]} components")
+    mask = np.asarray(mask, bool)
+    n = min(K, cfg.latent)
+    std = np.maximum(np.asarray(std_mm, np.float64) / cfg.map_scale_mm, 1e-6)
+    grid = np.zeros((K, cfg.size, cfg.size), np.float32)
+    grid[:, mask] = components
+    centre = np.zeros((cfg.size, cfg.size), np.float32)
+    centre[mask] = np.asarray(mean_mm, np.float32) / cfg.map_scale_mm
+    with torch.no_grad():
+        dec, enc = net.decoder, net.encoder
+        dec.basis.copy_(torch.from_numpy(grid))
+        dec.basis_mean.copy_(torch.from_numpy(centre)[None, None])
+        if dec.mean is not None:
+            dec.mean.copy_(dec.basis_mean)
+        dec.out.weight.zero_()
+        dec.out.bias.zero_()
+        dec.coef.weight.zero_()
+        dec.coef.bias.zero_()
+        dec.coef.weight[:n, :n] = torch.diag(torch.as_tensor(std[:n], dtype=torch.float32))
+        enc.project.weight.zero_()
+        enc.project.weight[:n, :n] = torch.diag(torch.as_tensor(1.0 / std[:n], dtype=torch.float32))
+        z = cfg.latent
+        enc.fc.weight.zero_()
+        enc.fc.bias.zero_()
+        enc.fc.bias[z:] = float(logvar)

@@ -238,6 +238,26 @@ def _stream_batches(corpus, cfg: TrainConfig, world: int, rank: int, face_model)
     return StreamBatches(schedule, IdentityStream(settings, cfg.stream_workers)), settings
 
 
+PCA_INIT_MAPS = 8000  # training maps the linear path's principal components are fitted on
+
+
+def _init_basis(net, corpus, train_rows, mask, seed: int) -> None:
+    """The linear path from a PCA of (up to PCA_INIT_MAPS of) the training maps: the untrained SDVAE is PCA-K."""
+    from .baselines import PCABaseline
+    from .net import init_from_pca
+
+    rng = np.random.default_rng(seed)
+    rows = np.sort(rng.permutation(train_rows)[:PCA_INIT_MAPS])
+    k = net.config.basis
+    if len(rows) <= k:
+        raise InputFileError(f"a {k}-map basis needs more than {k} training maps, the corpus has {len(rows)}")
+    t = time.perf_counter()
+    pca = PCABaseline.fit(corpus.maps(rows), k, mask, solver="randomized", seed=seed)
+    std = pca.singular_values_mm / math.sqrt(len(rows) - 1)
+    init_from_pca(net, pca.mean_mm, pca.components, std, pca.mask if pca.mask is not None else mask)
+    log.info("linear path: PCA-%d of %d training maps in %.1f s", k, len(rows), time.perf_counter() - t)
+
+
 def train(
     data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool = False, face_model: str | None = None
 ) -> Iterator[dict]:
@@ -298,6 +318,8 @@ def train(
 
         model = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
     mask = face_mask(corpus, train_rows if len(train_rows) else corpus.indices("train"))
+    if model_config.basis and start == 0:
+        _init_basis(net, corpus, train_rows, mask, cfg.seed)
     val_rows = np.sort(val_rows)[: cfg.val_maps] if len(val_rows) else np.sort(train_rows)[: cfg.val_maps]
     best = min((h["val_rmse_mm"] for h in history if "val_rmse_mm" in h), default=math.inf)
     threads_before = torch.get_num_threads()
