@@ -240,9 +240,9 @@ def _fcurve(idb, path: str):
         raise _Unpredictable
     if ad.action is None:
         return None
-    from bpy_extras import anim_utils
+    from .anim import channelbag
 
-    bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    bag = channelbag(idb)
     return bag.fcurves.find(path) if bag is not None else None
 
 

@@ -1,5 +1,6 @@
 """Animation plumbing: the control rig (an empty whose custom properties drive age and every shape key), bulk
-keyframes through Blender 5's channel-bag API, and the wrinkle-map node group with its drivers.
+keyframes through the channel-bag API (Blender 4.5 and 5.0: `anim.channelbag`), and the wrinkle-map node group
+with its drivers.
 
 Drivers use simple expressions only (`var`, `max(a, b)`, arithmetic), which Blender evaluates without Python, so
 files render on farms with script auto-run off, and with or without the add-on installed.
@@ -12,7 +13,7 @@ import numpy as np
 
 from ..sdvae_addon.errors import ShapeError
 from ..sdvae_addon.model import AGE_LIMITS_YEARS
-from . import face_object, units
+from . import anim, face_object, units
 
 AGE_PROP = "age"
 RIG_SUFFIX = " Controls"
@@ -23,13 +24,10 @@ RIG_SUFFIX = " Controls"
 
 def fcurve_for(idb, data_path: str, index: int = 0, frame: float = 1.0):
     """The F-curve animating `data_path` on `idb`, created (with its action and slot) if needed."""
-    from bpy_extras import anim_utils
-
     ad = idb.animation_data
     if ad is None or ad.action is None:
         idb.keyframe_insert(data_path, frame=frame)  # creates the action, its slot and channel bag
-        ad = idb.animation_data
-    bag = anim_utils.action_ensure_channelbag_for_slot(ad.action, ad.action_slot)
+    bag = anim.channelbag(idb, ensure=True)
     fc = bag.fcurves.find(data_path, index=index)
     if fc is None:
         fc = bag.fcurves.new(data_path, index=index)
@@ -53,12 +51,7 @@ def set_keyframes(idb, data_path: str, frames, values, index: int = 0, interpola
 
 
 def fcurves_of(idb):
-    from bpy_extras import anim_utils
-
-    ad = idb.animation_data
-    if ad is None or ad.action is None:
-        return []
-    bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    bag = anim.channelbag(idb)
     return list(bag.fcurves) if bag is not None else []
 
 
@@ -95,12 +88,7 @@ def _plain(fcd) -> None:
 
 def _take_animation(idb, data_path: str, ctrl, prop: str) -> bool:
     """Move the F-curve animating idb.data_path onto ctrl[prop] (so a driver from ctrl keeps the animation)."""
-    from bpy_extras import anim_utils
-
-    ad = idb.animation_data
-    if ad is None or ad.action is None:
-        return False
-    bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    bag = anim.channelbag(idb)
     fc = bag.fcurves.find(data_path) if bag is not None else None
     if fc is None or not len(fc.keyframe_points):
         return False
