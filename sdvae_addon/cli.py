@@ -169,6 +169,27 @@ def _model(name: str):
     return run
 
 
+_BATCH_ONLY = {"frames": "--frames", "scene": "--scene", "summary": "--summary", "extension_zip": "--zip"}
+
+
+def cmd_export(args) -> int:
+    """`export --run` (a checkpoint) or `export --blend` (a .blend's frames, through Blender in a child process)."""
+    if args.run and args.blend:
+        raise SdvaeError("export takes --run (a checkpoint) or --blend (a scene's frames), not both")
+    if args.blend:
+        from .farm import launch, options
+
+        return launch.run(options.config_from_args(args), debug=args.debug)
+    if not args.run:
+        raise SdvaeError("export needs --run RUN (export a trained checkpoint) or --blend FILE (export a scene's frames)")
+    given = [flag for k, flag in _BATCH_ONLY.items() if getattr(args, k) is not None]
+    if given or args.print_json:
+        raise SdvaeError(f"{', '.join(given) or '--json'} belong(s) to the batch export: add --blend FILE, or drop it")
+    from .model import commands
+
+    return commands.cmd_export(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m sdvae_addon", description="SDVAE facial detail for Blender: command-line tools of the core."
@@ -381,17 +402,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "export",
-        help="write a run as a shippable checkpoint (+ ONNX decoder) under a name",
-        description="Write RUN's weights (float16 unless --no-half), prior and configuration as NAME.safetensors, "
-        "and its decoder as NAME.decoder.onnx (decoding without torch), into the package's checkpoints folder "
-        "(loadable by NAME) or --out. An existing NAME.safetensors is kept unless --force.",
+        help="export a trained run as a checkpoint (--run), or a .blend's frames for a render farm (--blend)",
+        description="Two exports, told apart by their input. --run RUN: write RUN's weights (float16 unless "
+        "--no-half), prior and configuration as NAME.safetensors, and its decoder as NAME.decoder.onnx (decoding "
+        "without torch), into the package's checkpoints folder (loadable by NAME) or --out; an existing "
+        "NAME.safetensors is kept unless --force. --blend FILE: run the saved .blend through Blender (the bpy "
+        "module, scripts/farm_export.py) and write, per frame, each SDVAE face's detail map (EXR, mm), normal map, "
+        "detailed mesh and Cycles frame into --out; work whose outputs verify against OUT/manifest/ (SHA-256 and "
+        "the inputs' hashes) is skipped, so reruns are idempotent and resume after a kill; --force redoes it. "
+        "Exit 0: every frame done; 1: a frame failed (OUT/summaries/*.json lists it); 2: bad input.",
     )
-    p.add_argument("--run", required=True, help="run folder or checkpoint")
-    p.add_argument("--name", default="default", help="checkpoint name (default: default)")
-    p.add_argument("--out", help="folder (default: the package's checkpoints folder)")
+    p.add_argument("--run", help="checkpoint export: the run folder or checkpoint")
+    p.add_argument("--name", default="default", help="checkpoint export: checkpoint name (default: default)")
+    p.add_argument("--out", help="checkpoint export: folder (default: the package's checkpoints folder); "
+                   "--blend: the output folder (required)")
     p.add_argument("--half", action=argparse.BooleanOptionalAction, default=True, help="store float16 weights")
-    p.add_argument("--force", action="store_true", help="replace an existing checkpoint of that name")
-    p.set_defaults(func=_model("cmd_export"))
+    p.add_argument("--force", action="store_true", help="replace an existing checkpoint of that name; with --blend: "
+                   "redo work whose outputs already verify")
+    from .farm import options as farm_options
+
+    farm_options.add_arguments(p, blend_required=False)
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser(
         "eval",

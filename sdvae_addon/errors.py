@@ -29,3 +29,7 @@ class MissingDependencyError(SdvaeError):
 
 class DownloadError(SdvaeError):
     """A download failed (offline, wrong checksum); the message says how to provide the file locally."""
+
+
+class ExportError(SdvaeError):
+    """A batch export cannot start (frame range, output folder) or one of its frames failed."""

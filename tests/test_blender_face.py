@@ -112,7 +112,14 @@ def test_core_composition_matches_blender_level1(clean_scene, addon, ict_model):
     core = compose_detail(ict_model.vertices(), ict_model.topology, pattern, ict_model.skin_mask(), subdivision=sub)
     core_m = addon.bridge.units.cm_to_blender(core.vertices_cm)
     assert core_m.shape == blender.shape == (106117, 3)
-    err_mm = np.abs(core_m - blender).max() * 1000
+    if bpy.app.version < (5, 0, 0):
+        # Blender 4.5 numbers the subdivided vertices in another order (same surface): the distance from each
+        # vertex of either mesh to the nearest vertex of the other (the symmetric Hausdorff distance).
+        from scipy.spatial import cKDTree
+
+        err_mm = max(cKDTree(core_m).query(blender)[0].max(), cKDTree(blender).query(core_m)[0].max()) * 1000
+    else:
+        err_mm = np.abs(core_m - blender).max() * 1000
     print(f"level-1 core vs Blender: {err_mm:.2e} mm")
     assert err_mm < 1e-3, err_mm
 

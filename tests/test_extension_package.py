@@ -45,6 +45,6 @@ def test_version_lives_in_manifest_only():
     assert core_version() == version
     pattern = re.compile(r"""(?m)^\s*(__version__\s*=|bl_info\s*=|version\s*=\s*["']\d+\.\d+)""")
     for p in ROOT.rglob("*.py"):
-        if ".venv" in p.parts or "tests" in p.parts:
+        if ".venv" in p.parts or ".venv45" in p.parts or "tests" in p.parts:
             continue
         assert not pattern.search(p.read_text()), f"{p} defines a version; it belongs in blender_manifest.toml"
