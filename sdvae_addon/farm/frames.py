@@ -55,7 +55,15 @@ def parse_frames(text: str) -> FrameRange:
 
 
 def chunks(frames: FrameRange, size: int) -> list[FrameRange]:
-    """Consecutive chunks of `size` frames (the last one shorter), as OpenJD's CONTIGUOUS task chunking makes them."""
+    """Contiguous chunks of at most `size` frames, as Open Job Description's CONTIGUOUS task chunking makes them
+    from `defaultTaskCount`: ceil(N / size) chunks, balanced (the first N mod that count are one frame longer)."""
     if size < 1:
         raise ExportError(f"chunk size must be a whole number >= 1, got {size}")
-    return [FrameRange(a, min(a + size - 1, frames.last)) for a in range(frames.first, frames.last + 1, size)]
+    count = -(-len(frames) // size)
+    base, extra = divmod(len(frames), count)
+    out, a = [], frames.first
+    for k in range(count):
+        b = a + base + (k < extra) - 1
+        out.append(FrameRange(a, b))
+        a = b + 1
+    return out
