@@ -256,8 +256,8 @@ def run(cfg: options.ExportConfig) -> dict:
     frames = cfg.frames or FrameRange(scene.frame_start, scene.frame_end)
     if "render" in cfg.what and scene.camera is None:
         raise InputFileError(f"scene {scene.name!r} has no camera, so --what render cannot render: add one")
+    job = _Job(cfg, scene, frames, mf.sha256_file(blend))  # checks the faces: nothing is written before
     options.prepare_output(cfg.out)
-    job = _Job(cfg, scene, frames, mf.sha256_file(blend))
     say(
         f"{blend.name}: scene {scene.name!r}, faces {', '.join(o.name for o in job.faces)}, frames {frames}, "
         f"{', '.join(cfg.what)} -> {cfg.out}"

@@ -81,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     from sdvae_addon.farm import options
 
     signal.signal(signal.SIGTERM, _terminate)
+    caught: tuple = (SdvaeError,)  # + the installed extension's own copy of the class, once it is loaded
     try:
         cfg = options.config_from_args(args)
         if "bpy" not in sys.modules:  # the bpy module: never the user's Blender folder, unless they set one
@@ -91,21 +92,26 @@ def main(argv: list[str] | None = None) -> int:
 
         if cfg.blend is None and not bpy.data.filepath:
             raise SdvaeError("no .blend to export: give --blend FILE (or run blender -b FILE --python ...)")
+        if cfg.blend is not None:  # refuse a missing, corrupt or newer file before installing anything
+            from sdvae_addon.farm import blendfile
+
+            blendfile.check_version(cfg.blend, blendfile.read_header(cfg.blend).version, bpy.app.version)
         enable_extension(cfg.extension_zip)
         import importlib
 
+        caught = (SdvaeError, importlib.import_module(MODULE + ".sdvae_addon.errors").SdvaeError)
         farm = importlib.import_module(MODULE + ".bridge.farm")
         if cfg.blend is None:  # opened by blender -b before the extension was enabled: reopen with it
             cfg = options.ExportConfig(**{**cfg.__dict__, "blend": Path(bpy.data.filepath)})
         summary = farm.run(cfg)
-    except SdvaeError as e:
+    except KeyboardInterrupt:
+        print("interrupted: rerun the same command to resume", file=sys.stderr)
+        return 130
+    except caught as e:
         if args.debug:
             raise
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted: rerun the same command to resume", file=sys.stderr)
-        return 130
     if cfg.print_json:
         print(json.dumps(summary))
     return 0 if summary["ok"] else 1
