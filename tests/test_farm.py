@@ -180,3 +180,15 @@ def test_export_config_round_trips_through_the_script_arguments(tmp_path):
     assert cfg.what == ("mesh", "maps") and cfg.frames == FrameRange(3, 9) and cfg.force and cfg.print_json
     assert options.config_from_args(ap.parse_args(options.to_argv(cfg))) == cfg
     assert cfg.summary_path(cfg.frames) == tmp_path / "summaries" / "export_0003-0009.json"
+
+
+def test_flamenco_job_type_compiles_chunks():
+    """The Flamenco job type's Node tests (tests/flamenco, a stand-in of Flamenco's `author` API)."""
+    import shutil
+
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node not installed")
+    r = subprocess.run([node, "--test", str(ROOT / "tests" / "flamenco")], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0 and "# fail 0" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "# pass 4" in r.stdout
