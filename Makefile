@@ -15,7 +15,14 @@ CORPUS ?= data/corpus
 
 RUN ?= runs/default
 
-.PHONY: venv build test demo facemodel corpus default-checkpoint clean lint
+# Blender 4.5 LTS (what farms run): a second venv holding bpy 4.5.18 only; the rest comes from .venv through a
+# .pth file, so it costs one wheel. `make test-blender45` runs the Blender tests on it (CI runs it after `make test`).
+VENV45 := .venv45
+PY45 := $(VENV45)/bin/python
+STAMP45 := $(VENV45)/.installed
+BLENDER_TESTS := $(wildcard tests/test_blender_*.py) tests/test_extension_package.py
+
+.PHONY: venv venv45 build test test-blender45 demo facemodel corpus default-checkpoint clean lint bench-farm
 
 venv: $(STAMP)
 
@@ -24,6 +31,15 @@ $(STAMP): requirements.txt
 	$(PY) -m pip install --disable-pip-version-check -q -r requirements.txt
 	@touch $(STAMP)
 
+$(STAMP45): $(STAMP) requirements-blender45.txt
+	@test -x $(PY45) || $(PYTHON) -m venv $(VENV45)
+	$(PY) -c "import sysconfig; print(sysconfig.get_paths()['purelib'])" > \
+		"$$($(PY45) -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")/sdvae-main-venv.pth"
+	$(PY45) -m pip install --disable-pip-version-check -q --no-deps -r requirements-blender45.txt
+	@touch $(STAMP45)
+
+venv45: $(STAMP45)
+
 build: $(ZIP)
 
 $(ZIP): $(STAMP) $(SRC) sdvae_addon/checkpoints/default.safetensors
@@ -31,6 +47,9 @@ $(ZIP): $(STAMP) $(SRC) sdvae_addon/checkpoints/default.safetensors
 
 test: $(ZIP)
 	SDVAE_EXTENSION_ZIP=$(ZIP) $(PY) -m pytest -q tests $(PYTEST_ARGS)
+
+test-blender45: $(ZIP) $(STAMP45)
+	SDVAE_EXTENSION_ZIP=$(ZIP) $(PY45) -m pytest -q $(BLENDER_TESTS) $(PYTEST_ARGS)
 
 facemodel: $(STAMP)
 	$(PY) -m sdvae_addon fetch ict-facekit $(if $(ICT_ARCHIVE),--from-file $(ICT_ARCHIVE))
