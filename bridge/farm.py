@@ -222,7 +222,9 @@ class _Job:
         for ob in self.faces:
             rt, z, _, age = live.state(ob, bpy.context.evaluated_depsgraph_get())
             ws = wrinkle_set.build(
-                lambda c, a, ob=ob, rt=rt, z=z: live.face_map(ob, rt, z, c, a), rt.expression_names, age,
+                lambda c, a, ob=ob, rt=rt, z=z: live.face_map(ob, rt, z, c, a),
+                rt.expression_names,
+                age,
                 WRINKLE_AGE_KEY,
             )
             folder = self.out / "wrinkle_set" / _slug(ob)

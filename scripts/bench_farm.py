@@ -54,7 +54,10 @@ def make_scene(zip_path: Path, level: int, path: Path) -> int:
     env.setdefault("BLENDER_USER_RESOURCES", str(path.parent / "blender-user"))
     out = subprocess.run(
         [sys.executable, "-c", code, str(ROOT), str(zip_path), str(level), str(path)],
-        capture_output=True, text=True, env=env, check=False,
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
     )
     if out.returncode != 0:
         raise SystemExit(f"could not build the scene:\n{out.stderr[-2000:]}")
@@ -70,8 +73,11 @@ def one_process(blend: Path, out: Path, args, env) -> dict:
     if r.returncode != 0:
         raise SystemExit(f"the one-process export failed:\n{r.stderr[-3000:]}")
     summary = json.loads(r.stdout.strip().splitlines()[-1])
-    return {"seconds": round(seconds, 2), "frames_per_minute": round(FRAMES / seconds * 60, 2),
-            "in_process_frames_per_minute": summary["frames_per_minute"]}
+    return {
+        "seconds": round(seconds, 2),
+        "frames_per_minute": round(FRAMES / seconds * 60, 2),
+        "in_process_frames_per_minute": summary["frames_per_minute"],
+    }
 
 
 def openjd_two_workers(blend: Path, out: Path, args, env) -> dict:
@@ -79,15 +85,28 @@ def openjd_two_workers(blend: Path, out: Path, args, env) -> dict:
     from sdvae_addon.farm.frames import FrameRange, chunks
 
     openjd = Path(sys.executable).with_name("openjd")
-    params = {"BlenderFile": blend, "OutputDir": out, "Frames": f"1-{FRAMES}", "ChunkSize": args.chunk,
-              "What": args.what, "MeshFormat": args.mesh_format, "SdvaeRoot": ROOT, "Python": sys.executable}
+    params = {
+        "BlenderFile": blend,
+        "OutputDir": out,
+        "Frames": f"1-{FRAMES}",
+        "ChunkSize": args.chunk,
+        "What": args.what,
+        "MeshFormat": args.mesh_format,
+        "SdvaeRoot": ROOT,
+        "Python": sys.executable,
+    }
     base = [str(openjd), "run", str(TEMPLATE)] + [a for k, v in params.items() for a in ("-p", f"{k}={v}")]
     parts = [str(c) for c in chunks(FrameRange(1, FRAMES), args.chunk)]
     workers = [parts[0::2], parts[1::2]]
     t = time.perf_counter()
     procs = [
-        subprocess.Popen(base + ["--tasks", json.dumps([{"Frame": c} for c in w])], env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        subprocess.Popen(
+            base + ["--tasks", json.dumps([{"Frame": c} for c in w])],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         for w in workers
     ]
     logs = [p.communicate()[0] for p in procs]
@@ -95,8 +114,12 @@ def openjd_two_workers(blend: Path, out: Path, args, env) -> dict:
     for p, text in zip(procs, logs, strict=True):
         if p.returncode != 0:
             raise SystemExit(f"an openjd worker failed:\n{text[-3000:]}")
-    return {"seconds": round(seconds, 2), "frames_per_minute": round(FRAMES / seconds * 60, 2),
-            "workers": 2, "chunks": parts}
+    return {
+        "seconds": round(seconds, 2),
+        "frames_per_minute": round(FRAMES / seconds * 60, 2),
+        "workers": 2,
+        "chunks": parts,
+    }
 
 
 def main(argv=None) -> int:

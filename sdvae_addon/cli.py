@@ -181,7 +181,9 @@ def cmd_export(args) -> int:
 
         return launch.run(options.config_from_args(args), debug=args.debug)
     if not args.run:
-        raise SdvaeError("export needs --run RUN (export a trained checkpoint) or --blend FILE (export a scene's frames)")
+        raise SdvaeError(
+            "export needs --run RUN (export a trained checkpoint) or --blend FILE (export a scene's frames)"
+        )
     given = [flag for k, flag in _BATCH_ONLY.items() if getattr(args, k) is not None]
     if given or args.print_json:
         raise SdvaeError(f"{', '.join(given) or '--json'} belong(s) to the batch export: add --blend FILE, or drop it")
@@ -414,11 +416,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--run", help="checkpoint export: the run folder or checkpoint")
     p.add_argument("--name", default="default", help="checkpoint export: checkpoint name (default: default)")
-    p.add_argument("--out", help="checkpoint export: folder (default: the package's checkpoints folder); "
-                   "--blend: the output folder (required)")
+    p.add_argument(
+        "--out",
+        help="checkpoint export: folder (default: the package's checkpoints folder); "
+        "--blend: the output folder (required)",
+    )
     p.add_argument("--half", action=argparse.BooleanOptionalAction, default=True, help="store float16 weights")
-    p.add_argument("--force", action="store_true", help="replace an existing checkpoint of that name; with --blend: "
-                   "redo work whose outputs already verify")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing checkpoint of that name; with --blend: redo work whose outputs already verify",
+    )
     from .farm import options as farm_options
 
     farm_options.add_arguments(p, blend_required=False)

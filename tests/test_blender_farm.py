@@ -156,7 +156,11 @@ def test_kill_mid_export_then_resume(single, scene_blend, extension_zip, tmp_pat
     cmd = [sys.executable, "-m", "sdvae_addon", "export", "--blend", str(scene_blend), "--frames", f"1-{FRAMES}"]
     cmd += ["--out", str(out), "--what", WHAT]
     proc = subprocess.Popen(
-        cmd, cwd=ROOT, env=_env(extension_zip), start_new_session=True, stdout=subprocess.DEVNULL,
+        cmd,
+        cwd=ROOT,
+        env=_env(extension_zip),
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + 300
@@ -230,6 +234,26 @@ def test_a_failing_frame_exits_1_and_the_others_finish(scene_blend, extension_zi
     assert "frame 2 FAILED" in r.stderr
     r2 = subprocess.run(
         [sys.executable, "scripts/farm_export.py", "--blend", str(tmp_path / "nope.blend"), "--out", str(out)],
-        capture_output=True, text=True, cwd=ROOT, env=_env(extension_zip),
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=_env(extension_zip),
     )
     assert r2.returncode == 2 and r2.stderr.strip().splitlines()[-1].startswith("error: .blend file")
+
+
+def test_blender_b_style_run_of_the_script(single, scene_blend, extension_zip, tmp_path):
+    """As `blender -b FILE --python scripts/farm_export.py -- ARGS`: the file is open before the script runs (no
+    --blend), the arguments come after `--`; the script enables the extension and reopens the file with it."""
+    out = tmp_path / "b"
+    code = (
+        "import sys, runpy, bpy\n"
+        f"bpy.ops.wm.open_mainfile(filepath={str(scene_blend)!r})\n"
+        f"sys.argv = ['blender', '-b', {str(scene_blend)!r}, '--python', 'scripts/farm_export.py', '--',"
+        f" '--frames', '2-3', '--out', {str(out)!r}, '--what', 'maps,normals']\n"
+        "runpy.run_path('scripts/farm_export.py', run_name='__main__')\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=_env(extension_zip))
+    assert r.returncode == 0, r.stderr[-3000:]
+    want = {k: v for k, v in single[1].items() if k.startswith("maps/") and ("_0002" in k or "_0003" in k)}
+    assert _files(out) == want and len(want) == 4

@@ -33,8 +33,8 @@ def test_parse_frames():
 
 
 def _openjd_chunks(frames: str, size: int) -> list[str]:
-    from openjd.model import StepParameterSpaceIterator, create_job, decode_job_template, preprocess_job_parameters
     import yaml
+    from openjd.model import StepParameterSpaceIterator, create_job, decode_job_template, preprocess_job_parameters
 
     t = decode_job_template(template=yaml.safe_load(TEMPLATE.read_text()), supported_extensions=["TASK_CHUNKING"])
     values = {"BlenderFile": "/farm/scene.blend", "Frames": frames, "ChunkSize": str(size), "SdvaeRoot": "/farm"}

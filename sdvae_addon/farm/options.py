@@ -74,13 +74,15 @@ def add_arguments(p: argparse.ArgumentParser, blend_required: bool) -> None:
         default="obj",
         help="obj: one file per frame; abc/usd: one cache for the frames of this run (default obj)",
     )
-    g.add_argument(
-        "--normal-convention", choices=("OPENGL", "DIRECTX"), default="OPENGL", help="normal map green axis"
-    )
+    g.add_argument("--normal-convention", choices=("OPENGL", "DIRECTX"), default="OPENGL", help="normal map green axis")
     g.add_argument("--scene", help="scene to export (default: the file's active scene)")
     g.add_argument(
-        "--zip", type=Path, dest="extension_zip", metavar="ZIP", help="extension zip to install when the extension "
-        "is not installed (default: $SDVAE_EXTENSION_ZIP, then dist/sdvae-<version>.zip of the checkout)"
+        "--zip",
+        type=Path,
+        dest="extension_zip",
+        metavar="ZIP",
+        help="extension zip to install when the extension "
+        "is not installed (default: $SDVAE_EXTENSION_ZIP, then dist/sdvae-<version>.zip of the checkout)",
     )
     g.add_argument("--summary", type=Path, metavar="FILE", help="summary JSON (default OUT/summaries/export_A-B.json)")
     g.add_argument("--json", dest="print_json", action="store_true", help="print the summary JSON on stdout")
