@@ -470,9 +470,11 @@ def build_parser() -> argparse.ArgumentParser:
         "detail composition, numpy and torch. synth: corpus generation in maps/s (60 "
         "identities, 2 workers, alignment included) and the time of its parts. frame: 48 "
         "frames of an animated face (Subsurf 1) with live details and with them off, their ratio, and the "
-        "age / shape-key slider latency to the updated mesh (needs bpy). Medians over --repeat runs.",
+        "age / shape-key slider latency to the updated mesh (needs bpy). farm: frames/minute exporting 48 frames at "
+        "Subdivision 2, one process against openjd run with two workers (needs bpy, openjd; one pass). Medians over "
+        "--repeat runs.",
     )
-    p.add_argument("name", choices=["facemodel", "synth", "decode", "frame"])
+    p.add_argument("name", choices=["facemodel", "synth", "decode", "frame", "farm"])
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeat", type=int, default=5, help="runs per timing (median reported)")
     p.set_defaults(func=cmd_bench)

@@ -16,15 +16,16 @@ from ..errors import MissingDependencyError
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "bench_frame.py"
 
 
-def run(repeat: int = 3) -> dict:
-    if not SCRIPT.is_file():
-        raise MissingDependencyError(f"{SCRIPT} not found: `bench frame` runs from a checkout of the repository")
-    out = subprocess.run(
-        [sys.executable, str(SCRIPT), "--json", "--repeat", str(min(max(1, repeat), 5))],
-        capture_output=True,
-        text=True,
-    )
+def run_script(script: Path, *args: str) -> dict:
+    """Run a checkout's benchmark script with this interpreter and return the JSON it prints last."""
+    if not script.is_file():
+        raise MissingDependencyError(f"{script} not found: this benchmark runs from a checkout of the repository")
+    out = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True)
     if out.returncode != 0:
-        raise MissingDependencyError(f"bench_frame.py failed (exit {out.returncode}):\n{out.stderr[-1500:]}")
+        raise MissingDependencyError(f"{script.name} failed (exit {out.returncode}):\n{out.stderr[-1500:]}")
     text = out.stdout
     return json.loads(text[text.index("{") : text.rindex("}") + 1])
+
+
+def run(repeat: int = 3) -> dict:
+    return run_script(SCRIPT, "--json", "--repeat", str(min(max(1, repeat), 5)))
