@@ -268,7 +268,7 @@ def run(cfg: options.ExportConfig) -> dict:
     done, skipped, failed, written = [], [], {}, 0
     here = scene.frame_current
     work_t = time.perf_counter()
-    for i, f in enumerate(frames):
+    for i, f in enumerate(frames if job.frame_kinds else ()):  # none: only once-per-run outputs were asked for
         todo = [k for k in job.frame_kinds if not job.done(k, f"{f:04d}")]
         if not todo:
             skipped.append(f)
@@ -288,20 +288,22 @@ def run(cfg: options.ExportConfig) -> dict:
         n = len(done) + len(failed)
         left = (len(frames) - i - 1) * (time.perf_counter() - work_t) / max(n, 1)
         say(f"frame {f} ({i + 1}/{len(frames)}) in {time.perf_counter() - t:.2f} s, about {left:.0f} s left")
-    units_failed = {}
+    units_failed, units_done, units_skipped = {}, [], []
     once = []
     if "mesh" in cfg.what and cfg.mesh_format != "obj":
-        once.append(("mesh", frames.label, job.write_mesh_cache))
+        once.append(("mesh", f"{frames.label}.{cfg.mesh_format}", job.write_mesh_cache))
     if "wrinkle-set" in cfg.what:
         once.append(("wrinkle-set", "all", job.write_wrinkle_sets))
     for kind, key, fn in once:
         if job.done(kind, key):
+            units_skipped.append(f"{kind}_{key}")
             continue
         try:
             scene.frame_set(here)
             files = fn()
             job.manifest.write(kind, key, job.inputs[kind], files)
             written += len(files)
+            units_done.append(f"{kind}_{key}")
             say(f"{kind} {key}: {len(files)} files")
         except FRAME_ERRORS as e:
             units_failed[f"{kind}_{key}"] = f"{type(e).__name__}: {e}"
@@ -322,6 +324,8 @@ def run(cfg: options.ExportConfig) -> dict:
         "frames_done": done,
         "frames_skipped": skipped,
         "frames_failed": failed,
+        "units_done": units_done,  # once-per-run outputs: mesh caches (abc/usd), wrinkle-map sets
+        "units_skipped": units_skipped,
         "units_failed": units_failed,
         "files_written": written,
         "seconds": round(seconds, 3),
@@ -335,7 +339,8 @@ def run(cfg: options.ExportConfig) -> dict:
     except OSError as e:
         raise ExportError(f"cannot write the summary {path}: {e}") from None
     say(
-        f"done {len(done)}, skipped {len(skipped)} (verified), failed {len(failed) + len(units_failed)}; "
+        f"frames done {len(done)}, skipped {len(skipped)} (verified), failed {len(failed)}; once-per-run outputs "
+        f"done {len(units_done)}, skipped {len(units_skipped)}, failed {len(units_failed)}; "
         f"{written} files in {seconds:.1f} s; summary {path}"
     )
     return summary

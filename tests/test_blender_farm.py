@@ -257,3 +257,60 @@ def test_blender_b_style_run_of_the_script(single, scene_blend, extension_zip, t
     assert r.returncode == 0, r.stderr[-3000:]
     want = {k: v for k, v in single[1].items() if k.startswith("maps/") and ("_0002" in k or "_0003" in k)}
     assert _files(out) == want and len(want) == 4
+
+
+def test_render_alembic_usd_and_wrinkle_set(addon, scene_blend, tmp_path):
+    """The other outputs, in this process: Cycles frames, one Alembic and one USD cache over the run's frames (the
+    animated, displaced mesh: re-imported, frames differ), and the wrinkle-map set (neutral = the exact decoding)."""
+    farm = _mod(addon, "farm")
+    live = _mod(addon, "live")
+    from sdvae_addon.detail.mapio import read_map
+
+    bpy.ops.wm.open_mainfile(filepath=str(scene_blend))
+    scene = bpy.context.scene
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    scene.collection.objects.link(cam)
+    cam.location, cam.rotation_euler = (0.0, -0.6, 0.0), (1.5708, 0.0, 0.0)
+    scene.camera = cam
+    scene.render.engine = "CYCLES"
+    scene.cycles.samples, scene.cycles.use_denoising = 1, False
+    scene.render.resolution_x = scene.render.resolution_y = 32
+    scene.render.image_settings.file_format = "PNG"
+    blend = tmp_path / "staged.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    out = tmp_path / "out"
+    cfg = farm.options.ExportConfig(
+        blend=blend, out=out, frames=farm.FrameRange(2, 3), what=("render", "mesh", "wrinkle-set"), mesh_format="abc"
+    )
+    summary = farm.run(cfg)
+    assert summary["ok"] and summary["frames_done"] == [2, 3], summary
+    for f in (2, 3):
+        img = bpy.data.images.load(str(out / "render" / f"frame_{f:04d}.png"))
+        assert tuple(img.size) == (32, 32)
+    usd = farm.run(farm.options.ExportConfig(**{**cfg.__dict__, "what": ("mesh",), "mesh_format": "usd"}))
+    assert usd["ok"] and (out / "mesh" / "faces_0002-0003.usdc").stat().st_size > 1e6
+    assert usd["units_done"] == ["mesh_0002-0003.usd"] and usd["frames_done"] == usd["frames_skipped"] == []
+    again = farm.run(cfg)  # everything verifies: nothing is written
+    assert again["files_written"] == 0 and again["frames_skipped"] == [2, 3]
+    assert sorted(again["units_skipped"]) == ["mesh_0002-0003.abc", "wrinkle-set_all"]
+    # The Alembic cache holds the displaced mesh of frames 2 and 3 (vertex count of the face, moving).
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.alembic_import(filepath=str(out / "mesh" / "faces_0002-0003.abc"), as_background_job=False)
+    ob = next(o for o in bpy.data.objects if o.type == "MESH")
+    co = []
+    for f in (2, 3):
+        bpy.context.scene.frame_set(f)
+        me = ob.evaluated_get(bpy.context.evaluated_depsgraph_get()).to_mesh()
+        a = np.empty(3 * len(me.vertices), np.float32)
+        me.vertices.foreach_get("co", a)
+        co.append(a)
+    assert len(co[0]) == 3 * 26719 and np.abs(co[0] - co[1]).max() > 1e-4
+    # The wrinkle set's neutral map is the face decoded at expression 0 at the file's current frame's age.
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    face = bpy.data.objects["SDVAE Face"]
+    rt, z, _, age = live.state(face, bpy.context.evaluated_depsgraph_get())
+    meta = json.loads((out / "wrinkle_set" / "SDVAE_Face" / "wrinkle_set.json").read_text())
+    assert meta["age_neutral"] == pytest.approx(age) and len(meta["groups"]) == 16
+    neutral = read_map(out / "wrinkle_set" / "SDVAE_Face" / "neutral.exr")
+    np.testing.assert_allclose(neutral, rt.decode(z, np.zeros(len(rt.expression_names), np.float32), age), atol=1e-6)
+    assert len(list((out / "wrinkle_set" / "SDVAE_Face").glob("*.exr"))) == 18  # neutral, 16 groups, age

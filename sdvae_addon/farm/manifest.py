@@ -2,7 +2,7 @@
 from, so a rerun skips work whose outputs still verify and redoes the rest (idempotent, resumable after a kill).
 
 Layout in the output folder: `manifest/<kind>_<key>.json`, one record per unit of work (`maps_0001.json`,
-`mesh_0001-0048.json`, `wrinkle-set_all.json`), written atomically after its outputs, so chunk tasks running at
+`mesh_0001-0048.abc.json`, `wrinkle-set_all.json`), written atomically after its outputs, so chunk tasks running at
 once on one folder never write the same file; `manifest.json` merges them all (rewritten at the end of every run).
 A unit is done when its record's inputs hash matches and every listed file exists with its SHA-256. A kill leaves
 at most whole outputs without a record (redone on resume) and temporary `.<name>.*` files (removed on resume).
