@@ -84,7 +84,7 @@ def openjd_two_workers(blend: Path, out: Path, args, env) -> dict:
     sys.path.insert(0, str(ROOT))
     from sdvae_addon.farm.frames import FrameRange, chunks
 
-    openjd = Path(sys.executable).with_name("openjd")
+    openjd = [sys.executable, "-m", "openjd"]
     params = {
         "BlenderFile": blend,
         "OutputDir": out,
@@ -95,7 +95,7 @@ def openjd_two_workers(blend: Path, out: Path, args, env) -> dict:
         "SdvaeRoot": ROOT,
         "Python": sys.executable,
     }
-    base = [str(openjd), "run", str(TEMPLATE)] + [a for k, v in params.items() for a in ("-p", f"{k}={v}")]
+    base = [*openjd, "run", str(TEMPLATE)] + [a for k, v in params.items() for a in ("-p", f"{k}={v}")]
     parts = [str(c) for c in chunks(FrameRange(1, FRAMES), args.chunk)]
     workers = [parts[0::2], parts[1::2]]
     t = time.perf_counter()

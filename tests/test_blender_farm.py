@@ -129,9 +129,8 @@ def test_rerun_is_idempotent(single, scene_blend, extension_zip):
 
 
 def test_openjd_run_in_three_chunks_equals_one_process(single, scene_blend, extension_zip, tmp_path):
-    openjd = Path(sys.executable).with_name("openjd")
-    if not openjd.exists():
-        pytest.skip("openjd-cli not installed")
+    pytest.importorskip("openjd.cli", reason="openjd-cli not installed")
+    openjd = [sys.executable, "-m", "openjd"]  # also in .venv45, which sees .venv's packages
     out = tmp_path / "openjd-out"
     params = {
         "BlenderFile": scene_blend,
@@ -142,7 +141,7 @@ def test_openjd_run_in_three_chunks_equals_one_process(single, scene_blend, exte
         "SdvaeRoot": ROOT,
         "Python": sys.executable,
     }
-    cmd = [str(openjd), "run", str(TEMPLATE)] + [a for k, v in params.items() for a in ("-p", f"{k}={v}")]
+    cmd = [*openjd, "run", str(TEMPLATE)] + [a for k, v in params.items() for a in ("-p", f"{k}={v}")]
     r = subprocess.run(cmd, capture_output=True, text=True, env=_env(extension_zip), timeout=600)
     assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
     assert "Chunks run: 3" in r.stdout, r.stdout[-2000:]

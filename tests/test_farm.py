@@ -58,10 +58,9 @@ def test_chunks_are_openjds(frames, size):
 
 
 def test_openjd_check_validates_the_bundle():
-    openjd = Path(sys.executable).with_name("openjd")
-    if not openjd.exists():
-        pytest.skip("openjd-cli not installed")
-    out = subprocess.run([str(openjd), "check", str(TEMPLATE)], capture_output=True, text=True)
+    pytest.importorskip("openjd.cli", reason="openjd-cli not installed")
+    openjd = [sys.executable, "-m", "openjd"]  # also in .venv45, which sees .venv's packages
+    out = subprocess.run([*openjd, "check", str(TEMPLATE)], capture_output=True, text=True)
     assert out.returncode == 0 and "passes validation" in out.stdout, out.stdout + out.stderr
 
 
