@@ -25,7 +25,7 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-MODULE = "bl_ext.user_default.sdvae"
+MODULE = "bl_ext.user_default.sdvae"  # where a zip installed by this script goes
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,17 +46,21 @@ def _terminate(signum, frame):
     raise KeyboardInterrupt  # farm cancellation: atomic writes remove their temporary files, as after Ctrl-C
 
 
-def enable_extension(zip_path: Path | None) -> None:
-    """Enable the installed extension, else install it from the zip."""
+def enable_extension(zip_path: Path | None) -> str:
+    """Enable the installed extension (any repository: `bl_ext.<repo>.sdvae`), else install it from the zip into
+    `user_default`; returns its module name."""
     import addon_utils
     import bpy
 
     from sdvae_addon.errors import MissingDependencyError
 
-    if MODULE in {m.__name__ for m in addon_utils.modules()}:
-        addon_utils.enable(MODULE, default_set=True)
-        if addon_utils.check(MODULE)[1]:
-            return
+    installed = sorted(
+        m.__name__ for m in addon_utils.modules() if m.__name__.startswith("bl_ext.") and m.__name__.endswith(".sdvae")
+    )
+    for name in sorted(installed, key=lambda n: not addon_utils.check(n)[1]):  # an enabled one first
+        addon_utils.enable(name, default_set=True)
+        if addon_utils.check(name)[1]:
+            return name
     if zip_path is None:
         env = os.environ.get("SDVAE_EXTENSION_ZIP")
         version = tomllib.loads((ROOT / "blender_manifest.toml").read_text())["version"]
@@ -70,6 +74,7 @@ def enable_extension(zip_path: Path | None) -> None:
         filepath=str(zip_path), repo="user_default", enable_on_install=True
     ) != {"FINISHED"}:
         raise MissingDependencyError(f"could not install the extension from {zip_path}")
+    return MODULE
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,11 +101,11 @@ def main(argv: list[str] | None = None) -> int:
             from sdvae_addon.farm import blendfile
 
             blendfile.check_version(cfg.blend, blendfile.read_header(cfg.blend).version, bpy.app.version)
-        enable_extension(cfg.extension_zip)
+        module = enable_extension(cfg.extension_zip)
         import importlib
 
-        caught = (SdvaeError, importlib.import_module(MODULE + ".sdvae_addon.errors").SdvaeError)
-        farm = importlib.import_module(MODULE + ".bridge.farm")
+        caught = (SdvaeError, importlib.import_module(module + ".sdvae_addon.errors").SdvaeError)
+        farm = importlib.import_module(module + ".bridge.farm")
         if cfg.blend is None:  # opened by blender -b before the extension was enabled: reopen with it
             cfg = options.ExportConfig(**{**cfg.__dict__, "blend": Path(bpy.data.filepath)})
         summary = farm.run(cfg)
