@@ -26,6 +26,18 @@ from ..sdvae_addon.paths import atomic_path, atomic_write_text
 
 WRINKLE_AGE_KEY = 70.0  # the age delta's key age (as Bake Wrinkle Maps' default)
 FRAME_ERRORS = (SdvaeError, OSError, RuntimeError)  # RuntimeError: a bpy operator's ERROR report
+_STOP = {"requested": False}
+
+
+def request_stop() -> None:
+    """Ask a running export to stop after the frame it is on (a SIGTERM handler calls this: an exception raised
+    inside Blender's frame handlers would be swallowed by Blender)."""
+    _STOP["requested"] = True
+
+
+def _check_stop() -> None:
+    if _STOP["requested"]:
+        raise KeyboardInterrupt
 
 
 def say(msg: str) -> None:
@@ -246,6 +258,7 @@ def run(cfg: options.ExportConfig) -> dict:
         InputFileError, ExportError: bad input before any frame (file, scene, faces, range, output folder).
     """
     t0 = time.perf_counter()
+    _STOP["requested"] = False
     blend = Path(cfg.blend) if cfg.blend else Path(bpy.data.filepath)
     if cfg.blend is not None or not bpy.data.filepath:
         open_blend(blend)
@@ -269,6 +282,7 @@ def run(cfg: options.ExportConfig) -> dict:
     here = scene.frame_current
     work_t = time.perf_counter()
     for i, f in enumerate(frames if job.frame_kinds else ()):  # none: only once-per-run outputs were asked for
+        _check_stop()
         todo = [k for k in job.frame_kinds if not job.done(k, f"{f:04d}")]
         if not todo:
             skipped.append(f)
@@ -295,6 +309,7 @@ def run(cfg: options.ExportConfig) -> dict:
     if "wrinkle-set" in cfg.what:
         once.append(("wrinkle-set", "all", job.write_wrinkle_sets))
     for kind, key, fn in once:
+        _check_stop()
         if job.done(kind, key):
             units_skipped.append(f"{kind}_{key}")
             continue

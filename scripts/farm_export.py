@@ -42,8 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+_FARM: list = []  # the extension's bridge.farm once loaded
+
+
 def _terminate(signum, frame):
-    raise KeyboardInterrupt  # farm cancellation: atomic writes remove their temporary files, as after Ctrl-C
+    """Farm cancellation: before the export runs, stop now; during it, after the current frame (whole files only;
+    an exception raised here could land in one of Blender's handlers, which swallow it)."""
+    if _FARM:
+        _FARM[0].request_stop()
+    else:
+        raise KeyboardInterrupt
 
 
 def enable_extension(zip_path: Path | None) -> str:
@@ -106,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
 
         caught = (SdvaeError, importlib.import_module(module + ".sdvae_addon.errors").SdvaeError)
         farm = importlib.import_module(module + ".bridge.farm")
+        _FARM.append(farm)
         if cfg.blend is None:  # opened by blender -b before the extension was enabled: reopen with it
             cfg = options.ExportConfig(**{**cfg.__dict__, "blend": Path(bpy.data.filepath)})
         summary = farm.run(cfg)

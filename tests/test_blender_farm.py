@@ -179,6 +179,25 @@ def test_kill_mid_export_then_resume(single, scene_blend, extension_zip, tmp_pat
     assert _files(out) == reference  # no temporaries left, every output whole and equal
 
 
+def test_sigterm_stops_cleanly_with_exit_130(single, scene_blend, extension_zip, tmp_path):
+    """A farm cancelling the task (SIGTERM to the CLI): the export stops as after Ctrl-C, no temporary is left."""
+    out = tmp_path / "cancelled"
+    cmd = [sys.executable, "-m", "sdvae_addon", "export", "--blend", str(scene_blend), "--frames", f"1-{FRAMES}"]
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(out), "--what", WHAT], cwd=ROOT, env=_env(extension_zip), stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 300
+    while not (out / "manifest" / "maps_0001.json").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, "the export ended before it could be stopped"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 130 and "interrupted: rerun the same command to resume" in err, err[-2000:]
+    files = _files(out)
+    assert files and not [p for p in files if Path(p).name.startswith(".")]
+    assert all(single[1][p] == d for p, d in files.items())
+
+
 def test_bad_input_is_refused_before_anything_is_written(addon, scene_blend, tmp_path):
     import importlib
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib.util
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -27,7 +28,12 @@ def run(cfg: ExportConfig, debug: bool = False) -> int:
             f"{sys.executable} has no bpy module: install the pinned `bpy` (requirements.txt; Blender 4.5 LTS: "
             "bpy==4.5.18) or, with a Blender binary, run blender -b FILE --python scripts/farm_export.py -- ARGS"
         )
+    proc = subprocess.Popen(command(cfg, debug))
+    # A farm cancelling the task signals this process: pass SIGTERM on, so the export stops as after Ctrl-C.
+    previous = signal.signal(signal.SIGTERM, lambda *_: proc.terminate())
     try:
-        return subprocess.run(command(cfg, debug)).returncode
-    except KeyboardInterrupt:
-        return 130
+        return proc.wait()
+    except KeyboardInterrupt:  # Ctrl-C reached the child too (same process group)
+        return proc.wait()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
