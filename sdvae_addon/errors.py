@@ -41,3 +41,7 @@ class UnitsError(FitError):
 
 class FitCancelled(FitError):
     """The user cancelled a fit; nothing was written."""
+
+
+class ExportError(SdvaeError):
+    """A batch export cannot start (frame range, output folder) or one of its frames failed."""
