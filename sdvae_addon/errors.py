@@ -29,3 +29,7 @@ class MissingDependencyError(SdvaeError):
 
 class DownloadError(SdvaeError):
     """A download failed (offline, wrong checksum); the message says how to provide the file locally."""
+
+
+class LandmarkError(SdvaeError):
+    """Automatic landmarks failed (no face found on the scan, or nothing to render); the message says what to give."""

@@ -46,8 +46,11 @@ def verify_facexmodel(folder: Path) -> list[str]:
     return bad
 
 
-def download(url: str, dest: Path, progress: Progress | None = None, timeout_s: float = 30.0) -> None:
-    """Stream `url` to `dest` atomically; raise DownloadError with a way out when offline."""
+def download(
+    url: str, dest: Path, progress: Progress | None = None, timeout_s: float = 30.0, offline_hint: str | None = None
+) -> None:
+    """Stream `url` to `dest` atomically; raise DownloadError with a way out when offline (`offline_hint`: what to
+    do instead; the default names the ICT-FaceKit ways)."""
     tmp = dest.with_name(dest.name + ".part")
     try:
         with urllib.request.urlopen(url, timeout=timeout_s) as r, open(tmp, "wb") as f:
@@ -62,10 +65,13 @@ def download(url: str, dest: Path, progress: Progress | None = None, timeout_s: 
     except (urllib.error.URLError, OSError, TimeoutError) as e:
         tmp.unlink(missing_ok=True)
         reason = getattr(e, "reason", e)
-        raise DownloadError(
-            f"could not download {url} ({reason}). If this machine is offline, download that file elsewhere and run "
+        hint = offline_hint or (
             "`python -m sdvae_addon fetch ict-facekit --from-file ARCHIVE`, or set SDVAE_ICT_FACEKIT to an unpacked "
             "FaceXModel folder"
+        )
+        raise DownloadError(
+            f"could not download {url} ({reason}). If this machine is offline, download that file elsewhere and run "
+            f"{hint}"
         ) from None
 
 
