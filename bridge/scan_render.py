@@ -21,9 +21,7 @@ _BACKGROUND = (0.05, 0.05, 0.05)
 _SURFACE = (0.8, 0.8, 0.8)
 
 
-def render_views(
-    vertices: np.ndarray, faces: np.ndarray, views, size_px: int = 512
-) -> list[np.ndarray]:
+def render_views(vertices: np.ndarray, faces: np.ndarray, views, size_px: int = 512) -> list[np.ndarray]:
     """One (size_px, size_px, 3) uint8 RGB picture (row 0 at the top) per view.
 
     Args:

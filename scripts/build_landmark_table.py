@@ -89,6 +89,20 @@ class _Reference:
         self.model_landmarks_cm = model_landmarks_cm
 
 
+def to_json(table: dict) -> str:
+    """Indented JSON with one row of a table per line (short, diffable)."""
+    lines = ["{"]
+    items = list(table.items())
+    for i, (key, value) in enumerate(items):
+        end = "," if i < len(items) - 1 else ""
+        if isinstance(value, list) and value and isinstance(value[0], list):
+            rows = ",\n".join("  " + json.dumps(row) for row in value)
+            lines.append(f" {json.dumps(key)}: [\n{rows}\n ]{end}")
+        else:
+            lines.append(f" {json.dumps(key)}: {json.dumps(value)}{end}")
+    return "\n".join(lines) + "\n}\n"
+
+
 def main(argv=None) -> int:
     from sdvae_addon.fit.landmarks import TABLE_PATH
 
@@ -99,7 +113,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     table = build(args.ict_facekit, args.mediapipe_model)
     with atomic_path(args.out) as tmp:
-        tmp.write_text(json.dumps(table, indent=1) + "\n")
+        tmp.write_text(to_json(table))
     print(f"{args.out}: 68 landmarks, {len(table['meta']['outside_mediapipe_mesh'])} outside MediaPipe's mesh, "
           f"nearest MediaPipe point median {table['meta']['nearest_point_mm_median']} mm")  # fmt: skip
     return 0

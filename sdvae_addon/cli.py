@@ -114,19 +114,21 @@ def cmd_info(args) -> int:
 
 def cmd_fetch(args) -> int:
     from .facemodel.fetch import fetch_ict_facekit
+    from .fit.mediapipe_model import fetch_face_landmarker
 
     bar = None
+    fetch = fetch_ict_facekit if args.asset == "ict-facekit" else fetch_face_landmarker
 
     def progress(done, total):
         nonlocal bar
         if bar is None:
             from tqdm import tqdm
 
-            bar = tqdm(total=total, unit="B", unit_scale=True, desc="ICT-FaceKit", disable=not sys.stderr.isatty())
+            bar = tqdm(total=total, unit="B", unit_scale=True, desc=args.asset, disable=not sys.stderr.isatty())
         bar.update(done - bar.n)
 
     try:
-        path = fetch_ict_facekit(from_file=args.from_file, progress=progress, force=args.force)
+        path = fetch(from_file=args.from_file, progress=progress, force=args.force)
     finally:
         if bar is not None:
             bar.close()
@@ -184,11 +186,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "fetch",
         help="download and verify an asset into the user cache",
-        description="Download the ICT-FaceKit repository archive at the pinned commit, verify every "
+        description="ict-facekit: download the ICT-FaceKit repository archive at the pinned commit, verify every "
         "FaceXModel file against embedded SHA-256 sums and install it into the user cache. "
-        "Offline, pass --from-file with that archive or an archive of FaceXModel/.",
+        "mediapipe: download MediaPipe's face_landmarker.task (automatic scan landmarks) and verify its SHA-256. "
+        "Offline, pass --from-file with that archive (or an archive of FaceXModel/), or that .task file.",
     )
-    p.add_argument("asset", choices=["ict-facekit"])
+    p.add_argument("asset", choices=["ict-facekit", "mediapipe"])
     p.add_argument("--from-file", metavar="ARCHIVE", help="use a local archive instead of downloading")
     p.add_argument("--force", action="store_true", help="reinstall even if a verified copy is installed")
     p.set_defaults(func=cmd_fetch)

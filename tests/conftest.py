@@ -11,6 +11,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared"
 ICT_ARCHIVE = SHARED / "assets" / "ict-facekit" / "FaceXModel.tar.xz"
+MEDIAPIPE_MODEL = SHARED / "assets" / "mediapipe" / "face_landmarker.task"
+LEE_PERRY_SMITH = SHARED / "assets" / "scans" / "LeePerrySmith" / "LeePerrySmith.glb"
 
 # Before anything imports bpy: a throw-away Blender user folder (removed at exit), so tests never touch a real
 # installation and leave no ~175 MB folder behind.
@@ -20,11 +22,21 @@ from sdvae_addon.paths import scratch_blender_user  # noqa: E402
 scratch_blender_user("sdvae-test-blender-")
 if "SDVAE_ICT_FACEKIT" not in os.environ and ICT_ARCHIVE.exists():
     os.environ["SDVAE_ICT_FACEKIT"] = str(ICT_ARCHIVE)
+if "SDVAE_MEDIAPIPE_MODEL" not in os.environ and MEDIAPIPE_MODEL.exists():
+    os.environ["SDVAE_MEDIAPIPE_MODEL"] = str(MEDIAPIPE_MODEL)
 
 
 def need_ict():
     if not os.environ.get("SDVAE_ICT_FACEKIT"):
         pytest.skip("ICT-FaceKit archive not available (expected ../shared/assets/ict-facekit/FaceXModel.tar.xz)")
+
+
+def need_mediapipe():
+    """Automatic landmarks need mediapipe, its model bundle and bpy (the renderer)."""
+    pytest.importorskip("mediapipe")
+    pytest.importorskip("bpy")
+    if not os.environ.get("SDVAE_MEDIAPIPE_MODEL"):
+        pytest.skip("MediaPipe face_landmarker.task not available (expected ../shared/assets/mediapipe/)")
 
 
 @pytest.fixture(scope="session")

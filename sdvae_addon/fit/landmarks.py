@@ -42,6 +42,8 @@ MIN_FOUND = 48  # plausibility: landmarks whose ray hit the scan
 HYPOTHESES_PER_STAGE = 6  # views landmarked per search stage (best detector scores first)
 COARSE_TRIM = 0.4  # a search view's pose comes from the 60 % of landmarks that fit best (profiles hide the rest)
 COARSE_MIN_FACING = 0.0  # a search view may see the face from the side: the frontal re-render fixes that
+FINAL_TRIM = 0.15  # the frontal view's pose: from the 85 % of landmarks that fit best
+OUTLIER_CM = 2.0  # a lifted landmark this far from the fitted layout is dropped (found False)
 REFINEMENTS = 3  # search hypotheses refined at most, best score first
 REFINE_AGAIN_DEG = 8.0  # a frontal view whose landmarks turn the face by more than this is rendered again
 
@@ -178,7 +180,9 @@ def blender_renderer() -> Renderer:
         path = Path(__file__).resolve().parents[2] / "bridge" / "scan_render.py"
         spec = importlib.util.spec_from_file_location(name, path)
         if spec is None or not path.is_file():
-            raise MissingDependencyError(f"{path} is missing: automatic landmarks need the Blender layer; {NO_FACE_ADVICE}")
+            raise MissingDependencyError(
+                f"{path} is missing: automatic landmarks need the Blender layer; {NO_FACE_ADVICE}"
+            )
         module = importlib.util.module_from_spec(spec)
         try:
             spec.loader.exec_module(module)
@@ -266,13 +270,19 @@ def robust_similarity(model_cm: np.ndarray, points: np.ndarray, trim: float):
     return (s, r, t), inl, float(np.sqrt((resid[inl] ** 2).mean()))
 
 
-def _hypothesis(view, score, points_px, vertices, faces, table, trim: float = 0.0) -> _Hypothesis | None:
+def _hypothesis(view, score, points_px, vertices, faces, table, trim: float = FINAL_TRIM) -> _Hypothesis | None:
     pts, hit = lift(view, table.apply(points_px), view.to_view(vertices), faces)
     if hit.sum() < 8:
         return None
-    sim, _, rms_cm = robust_similarity(table.model_landmarks_cm[hit], pts[hit], trim)
-    facing = float((sim[1] @ np.array([0.0, 0.0, 1.0])) @ view.direction)
-    return _Hypothesis(view, score, pts, hit, sim, rms_cm, facing)
+    (s, r, t), _, rms_cm = robust_similarity(table.model_landmarks_cm[hit], pts[hit], trim)
+    facing = float((r @ np.array([0.0, 0.0, 1.0])) @ view.direction)
+    if s > 0:
+        # A ray that passed the face (beyond the jaw's silhouette, into the open mouth) lands far from where the
+        # model's layout puts that landmark: not found rather than wrong.
+        far = np.linalg.norm(s * table.model_landmarks_cm @ r.T + t - pts, axis=1) > s * OUTLIER_CM
+        hit = hit & ~far
+        pts[~hit] = np.nan
+    return _Hypothesis(view, score, pts, hit, (s, r, t), rms_cm, facing)
 
 
 def frontal_view(similarity, table: LandmarkTable, size_px: int = SIZE_PX) -> OrthoView:

@@ -24,7 +24,9 @@ log = logging.getLogger(__name__)
 MEDIAPIPE_VERSION = "1.2.3"  # keep in step with requirements.txt
 ENV_VAR = "SDVAE_MEDIAPIPE_MODEL"
 MODEL_NAME = "face_landmarker.task"
-MODEL_URL = "https://storage.googleapis.com/mediapipe-models/face_landmarker/face_landmarker/float16/1/face_landmarker.task"
+MODEL_URL = (
+    "https://storage.googleapis.com/mediapipe-models/face_landmarker/face_landmarker/float16/1/face_landmarker.task"
+)
 MODEL_SHA256 = "64184e229b263107bc2b804c6625db1341ff2bb731874b0bcc2fe6544e0bc9ff"  # float16 v1, 3,758,596 bytes
 NUM_POINTS = 478
 
@@ -73,7 +75,9 @@ def fetch_face_landmarker(from_file: str | os.PathLike | None = None, url: str =
     part = target.with_name(target.name + ".fetch")
     try:
         if from_file is None:
-            download(url, part, progress, offline_hint=f"`python -m sdvae_addon fetch mediapipe --from-file {MODEL_NAME}`")
+            download(
+                url, part, progress, offline_hint=f"`python -m sdvae_addon fetch mediapipe --from-file {MODEL_NAME}`"
+            )
         else:
             src = Path(from_file).expanduser()
             if not src.is_file():
@@ -94,7 +98,8 @@ def fetch_face_landmarker(from_file: str | os.PathLike | None = None, url: str =
 
 def mediapipe_missing_message() -> str:
     return (
-        f"mediapipe is not installed; it is needed for automatic scan landmarks. Install mediapipe=={MEDIAPIPE_VERSION} "
+        "mediapipe is not installed; it is needed for automatic scan landmarks. "
+        f"Install mediapipe=={MEDIAPIPE_VERSION} "
         "(`pip install mediapipe==1.2.3`, or the add-on preferences in Blender), or give the landmarks as a file "
         "(`--landmarks FILE`, 68 x 3 points in the scan's space)"
     )
