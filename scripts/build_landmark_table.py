@@ -1,9 +1,11 @@
 """Rebuild `sdvae_addon/fit/mediapipe_to_ict68.json`: MediaPipe's 478 points -> ICT-FaceKit's 68 landmark vertices.
 
-The table is derived from the face model itself: the ICT neutral face is rendered the way scans are (Workbench,
-grey, orthographic, from its own front, framed as `detect_scan_landmarks` frames a face), MediaPipe finds its 478
-points, and each of the 68 landmark vertices, projected into that picture, is written as a barycentric combination
-of the three MediaPipe points of the Delaunay triangle (of the 478 points in the picture) that holds it.
+The table is derived from the face model itself. ICT faces are rendered the way scans are (Workbench, grey,
+orthographic, from their own front, framed as `detect_scan_landmarks` frames a face): the neutral and 31 random
+identities with mild expressions (a seed of its own, never the tests'). MediaPipe finds its 478 points on each;
+each of the 68 landmark vertices, projected into the pictures, is written as a weighted sum of the 8 MediaPipe points
+nearest to it (weights summing to 1, least squares over all pictures with a small ridge). On held-out random faces
+this halves the jaw line's bias against a barycentric table from the neutral alone (README: figures).
 
     .venv/bin/python scripts/build_landmark_table.py [--out PATH] [--ict-facekit PATH] [--mediapipe-model PATH]
 """
@@ -24,60 +26,101 @@ from sdvae_addon.paths import atomic_path, scratch_blender_user  # noqa: E402
 
 scratch_blender_user("sdvae-landmark-table-")
 
+FACES = 32  # the neutral + 31 random identities
+SEED = 2026
+NEIGHBOURS = 8  # MediaPipe points per landmark
+RIDGE_PX2 = 100.0  # pulls the weights towards equal shares where the pictures do not decide them
+IDENTITY_SD = 1.0  # identity coefficients ~ N(0, 1)
+EXPRESSION_SD = 0.15  # expression coefficients ~ max(0, N(0, 0.15)): mild, mixed expressions
 
-def build(ict_path=None, model_path=None, size_px: int | None = None) -> dict:
-    from scipy.spatial import Delaunay
 
+def training_faces(model, n: int = FACES, seed: int = SEED):
+    """(V, 3) cm vertex arrays: the neutral first, then random identities with mild expressions."""
+    rng = np.random.default_rng(seed)
+    yield model.neutral_cm.astype(np.float64)
+    for _ in range(n - 1):
+        ident = rng.normal(0, IDENTITY_SD, model.num_identities).astype(np.float32)
+        expr = np.clip(rng.normal(0, EXPRESSION_SD, model.num_expressions), 0, 1).astype(np.float32)
+        yield model.vertices(ident, expr).astype(np.float64)
+
+
+def solve_weights(
+    points_px: np.ndarray, targets_px: np.ndarray, neighbours: int = NEIGHBOURS, ridge: float = RIDGE_PX2
+):
+    """Per landmark, the `neighbours` nearest MediaPipe points and weights w (sum 1) minimising
+    sum over pictures |sum_j w_j p_j - x|² + ridge |w|².
+
+    Args:
+        points_px: (R, 478, 2) MediaPipe points in R pictures.
+        targets_px: (R, 68, 2) the landmark vertices projected into the same pictures.
+    Returns:
+        ((68, n) int indices, (68, n) float weights).
+    """
+    mean = points_px.mean(0)
+    k_all = targets_px.shape[1]
+    idx = np.zeros((k_all, neighbours), dtype=np.int64)
+    weights = np.zeros((k_all, neighbours))
+    for k in range(k_all):
+        near = np.argsort(np.linalg.norm(mean - targets_px[:, k].mean(0), axis=1))[:neighbours]
+        a = np.concatenate([points_px[:, near, 0], points_px[:, near, 1]])  # (2R, n)
+        b = np.concatenate([targets_px[:, k, 0], targets_px[:, k, 1]])
+        n = len(near)
+        kkt = np.block([[a.T @ a + ridge * np.eye(n), np.ones((n, 1))], [np.ones((1, n)), np.zeros((1, 1))]])
+        weights[k] = np.linalg.solve(kkt, np.concatenate([a.T @ b, [1.0]]))[:n]
+        idx[k] = near
+    return idx, weights
+
+
+def build(ict_path=None, model_path=None, size_px: int | None = None, faces: int = FACES) -> dict:
     from sdvae_addon.facemodel.ict import load_ict
     from sdvae_addon.fit import landmarks as lm
     from sdvae_addon.fit.mediapipe_model import FaceFinder, sha256_of
 
     size_px = size_px or lm.SIZE_PX
     model = load_ict(ict_path)
-    vertices = model.neutral_cm.astype(np.float64)
-    faces = lm.model_render_triangles(model)
+    tris = lm.model_render_triangles(model)
     ids = model.landmark_vertices.astype(np.int64)
-    # ICT's axes are the view's (Y up, +Z out of the face): the identity similarity is the model's frontal pose.
-    view = lm.frontal_view((1.0, np.eye(3), np.zeros(3)), _Reference(vertices[ids]), size_px)
-    (picture,) = lm.blender_renderer()(vertices, faces, [view], size_px)
+    neutral_landmarks = model.neutral_cm[ids].astype(np.float64)
+    render = lm.blender_renderer()
+    points, targets, scores = [], [], []
     with FaceFinder(model_path) as finder:
-        score = finder.score(picture)
-        mp_px = finder.landmarks_px(picture)
+        for vertices in training_faces(model, faces):
+            # ICT's axes are the view's (Y up, +Z out of the face): the identity similarity is its frontal pose.
+            view = lm.frontal_view((1.0, np.eye(3), np.zeros(3)), _Reference(vertices[ids]), size_px)
+            (picture,) = render(vertices, tris, [view], size_px)
+            px = finder.landmarks_px(picture)
+            if px is None:
+                continue
+            scores.append(finder.score(picture))
+            xy = view.to_view(vertices[ids])[:, :2]
+            scale = 2.0 * view.half_extent / size_px  # cm per pixel
+            targets.append(np.stack([(xy[:, 0] + view.half_extent) / scale, (view.half_extent - xy[:, 1]) / scale], 1))
+            points.append(px)
         path = finder.model_path
-    if mp_px is None:
-        raise SystemExit("MediaPipe found no face on the rendered ICT neutral: the renderer or the model is broken")
-    xy = view.to_view(vertices[ids])[:, :2]
-    scale = 2.0 * view.half_extent / size_px  # cm per pixel
-    target_px = np.stack([(xy[:, 0] + view.half_extent) / scale, (view.half_extent - xy[:, 1]) / scale], axis=1)
-    tri = Delaunay(mp_px)
-    simplex = tri.find_simplex(target_px)
-    centroids = mp_px[tri.simplices].mean(1)
-    outside = simplex < 0
-    for k in np.flatnonzero(outside):  # beyond MediaPipe's face oval: the nearest triangle, extrapolated
-        simplex[k] = int(np.argmin(np.linalg.norm(centroids - target_px[k], axis=1)))
-    idx = tri.simplices[simplex]  # (68, 3)
-    weights = np.empty((68, 3))
-    for k in range(68):
-        a = np.vstack([mp_px[idx[k]].T, np.ones(3)])
-        weights[k] = np.linalg.solve(a, np.array([*target_px[k], 1.0]))
-    nearest = np.linalg.norm(mp_px[None] - target_px[:, None], axis=2).min(1) * scale * 10.0
+    if len(points) < faces // 2:
+        raise SystemExit(f"MediaPipe found a face on only {len(points)} of {faces} renders: the renderer is broken")
+    points, targets = np.array(points), np.array(targets)
+    idx, weights = solve_weights(points, targets)
+    fitted = np.einsum("kj,rkjd->rkd", weights, points[:, idx])
+    resid_mm = np.linalg.norm(fitted - targets, axis=2) * scale * 10.0
     return {
         "about": "MediaPipe Face Landmarker's 478 points -> ICT-FaceKit's 68 Multi-PIE landmark vertices; each "
         "landmark = sum(weights[k][j] * point[mediapipe_indices[k][j]]) in the picture. Built by "
-        "scripts/build_landmark_table.py from a render of the ICT neutral face.",
+        "scripts/build_landmark_table.py from renders of ICT faces.",
         "landmark_vertices": ids.tolist(),
         "mediapipe_indices": idx.astype(int).tolist(),
         "weights": np.round(weights, 6).tolist(),
-        "model_landmarks_cm": np.round(vertices[ids], 5).tolist(),
+        "model_landmarks_cm": np.round(neutral_landmarks, 5).tolist(),
         "meta": {
             "face_model": model.name,
             "mediapipe_model_sha256": sha256_of(path),
             "size_px": size_px,
-            "half_extent_cm": view.half_extent,
-            "detector_score": round(float(score), 4),
-            "outside_mediapipe_mesh": [int(k) for k in np.flatnonzero(outside)],
-            "nearest_point_mm_median": round(float(np.median(nearest)), 3),
-            "nearest_point_mm_max": round(float(nearest.max()), 3),
+            "half_extent_cm": lm.FACE_HALF_EXTENT_CM,
+            "renders": len(points),
+            "seed": SEED,
+            "detector_score_min": round(float(min(scores)), 4),
+            "fit_residual_mm_median": round(float(np.median(resid_mm)), 3),
+            "fit_residual_mm_p90": round(float(np.percentile(resid_mm, 90)), 3),
         },
     }
 
@@ -114,8 +157,9 @@ def main(argv=None) -> int:
     table = build(args.ict_facekit, args.mediapipe_model)
     with atomic_path(args.out) as tmp:
         tmp.write_text(to_json(table))
-    print(f"{args.out}: 68 landmarks, {len(table['meta']['outside_mediapipe_mesh'])} outside MediaPipe's mesh, "
-          f"nearest MediaPipe point median {table['meta']['nearest_point_mm_median']} mm")  # fmt: skip
+    meta = table["meta"]
+    print(f"{args.out}: 68 landmarks from {meta['renders']} renders; in the picture the table is "
+          f"{meta['fit_residual_mm_median']} mm off (median; p90 {meta['fit_residual_mm_p90']} mm)")  # fmt: skip
     return 0
 
 

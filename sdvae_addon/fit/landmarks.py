@@ -112,11 +112,11 @@ class ScanLandmarks:
 
 @dataclasses.dataclass(frozen=True)
 class LandmarkTable:
-    """MediaPipe's 478 points -> the model's 68 landmark vertices: each landmark is a weighted sum of 3 points."""
+    """MediaPipe's 478 points -> the model's 68 landmark vertices: each landmark is a weighted sum of J points."""
 
     landmark_vertices: np.ndarray  # (68,) int, the model's vertex of each landmark
-    mediapipe_indices: np.ndarray  # (68, 3) int, into the 478 points
-    weights: np.ndarray  # (68, 3) float, barycentric in the picture (sum 1)
+    mediapipe_indices: np.ndarray  # (68, J) int, into the 478 points
+    weights: np.ndarray  # (68, J) float, in the picture (each row sums to 1)
     model_landmarks_cm: np.ndarray  # (68, 3) the neutral model's landmark vertices, cm (plausibility reference)
     meta: dict
 
@@ -138,7 +138,8 @@ def load_landmark_table(path: str | Path = TABLE_PATH) -> LandmarkTable:
         meta=d.get("meta", {}),
     )
     shapes = (t.landmark_vertices.shape, t.mediapipe_indices.shape, t.weights.shape, t.model_landmarks_cm.shape)
-    if shapes != ((68,), (68, 3), (68, 3), (68, 3)) or t.mediapipe_indices.max() >= NUM_POINTS:
+    j = t.weights.shape[-1]
+    if shapes != ((68,), (68, j), (68, j), (68, 3)) or t.mediapipe_indices.max() >= NUM_POINTS:
         raise ShapeError(f"{path}: not a 68-landmark table ({shapes}): rebuild it with scripts/build_landmark_table.py")
     return t
 
