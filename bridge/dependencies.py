@@ -1,5 +1,6 @@
-"""Optional Python packages in Blender: onnxruntime (bundled as wheels: generating and animating) and torch (fitting
-and training), installed on request into the extension's own user directory. Nothing here imports either."""
+"""Optional Python packages in Blender: onnxruntime (bundled as wheels: generating and animating), torch (fitting
+and training) and mediapipe (automatic scan landmarks), the last two installed on request into the extension's own
+user directory. Nothing here imports any of them."""
 
 from __future__ import annotations
 
@@ -20,8 +21,13 @@ ADDON_PACKAGE = __package__.rpartition(".")[0]  # bl_ext.<repo>.sdvae, as bridge
 ONNXRUNTIME_VERSION = "1.32.0"
 TORCH_VERSION = "2.13.0"
 TORCH_INDEX_URL = "https://download.pytorch.org/whl/cpu"  # the CPU build: a plain `pip install torch` pulls CUDA
+MEDIAPIPE_VERSION = "1.2.3"
 
-NEEDED_FOR = {"onnxruntime": "generating and animating detail", "torch": "fitting and training"}
+NEEDED_FOR = {
+    "onnxruntime": "generating and animating detail",
+    "torch": "fitting and training",
+    "mediapipe": "automatic scan landmarks (Fit to Scan without a landmarks file)",
+}
 OFFLINE_MESSAGE = "Allow online access in Preferences > System to install torch"
 
 
@@ -69,6 +75,30 @@ def _torch_command(target: str) -> list[str]:
     ]  # fmt: skip
 
 
+def _mediapipe_command(target: str) -> list[str]:
+    import numpy
+
+    # numpy pinned to Blender's own: mediapipe's unpinned numpy would otherwise land a numpy 2 beside it.
+    return [
+        sys.executable, "-m", "pip", "install", "--target", target,
+        f"mediapipe=={MEDIAPIPE_VERSION}", f"numpy=={numpy.__version__}",
+    ]  # fmt: skip
+
+
+def mediapipe_install_command() -> list[str]:
+    """pip installing the pinned mediapipe into site_dir() (created) with Blender's own Python."""
+    return _mediapipe_command(site_dir())
+
+
+def fitting_missing() -> list[str]:
+    """What Fit to Scan lacks, one sentence each (empty: nothing); reads metadata, imports nothing."""
+    out = []
+    for name in ("torch", "mediapipe"):
+        if _installed(name)[0] is None:
+            out.append(f"{name} is not installed (needed for {NEEDED_FOR[name]}): Preferences > Add-ons > SDVAE")
+    return out
+
+
 def torch_install_command() -> list[str]:
     """pip installing the pinned CPU torch into site_dir() (created) with Blender's own Python."""
     return _torch_command(site_dir())
@@ -92,6 +122,7 @@ def status() -> dict:
     for name, pinned, install in (
         ("onnxruntime", ONNXRUNTIME_VERSION, "bundled in the extension zip: reinstall the extension from its zip"),
         ("torch", TORCH_VERSION, shlex.join(_torch_command(site))),
+        ("mediapipe", MEDIAPIPE_VERSION, shlex.join(_mediapipe_command(site))),
     ):
         version, location = _installed(name)
         out[name] = {
@@ -124,6 +155,11 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
     bl_options = {"REGISTER"}
 
     _running = False  # one install at a time, across instances
+    package = "torch"  # what this operator installs (SDVAE_OT_install_mediapipe: "mediapipe")
+
+    @staticmethod
+    def install_command() -> list[str]:
+        return torch_install_command()
 
     @classmethod
     def poll(cls, context):
@@ -131,12 +167,12 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
             cls.poll_message_set(OFFLINE_MESSAGE)
             return False
         if cls._running:
-            cls.poll_message_set("torch is being installed")
+            cls.poll_message_set(f"{cls.package} is being installed")
             return False
         return True
 
     def _start(self):
-        self._cmd = torch_install_command()
+        self._cmd = type(self).install_command()
         self._lines: list[str] = []
         print("sdvae:", shlex.join(self._cmd))
         self._proc = _popen(self._cmd)
@@ -158,16 +194,21 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
             hint = " (Blender's Python has no pip: run it with -m ensurepip)" if "No module named pip" in tail else ""
             self.report(
                 {"ERROR"},
-                f"Installing torch failed (pip exit {rc}){hint}: {tail[-400:]}. Command: {shlex.join(self._cmd)}",
+                f"Installing {self.package} failed (pip exit {rc}){hint}: {tail[-400:]}. "
+                f"Command: {shlex.join(self._cmd)}",
             )
             return {"CANCELLED"}
         ensure_site_on_path()
         importlib.invalidate_caches()
-        version, location = _installed("torch")
+        version, location = _installed(self.package)
         if version is None:
-            self.report({"ERROR"}, f"pip finished but torch is not importable from {site_dir()}: {tail[-300:]}")
+            self.report(
+                {"ERROR"}, f"pip finished but {self.package} is not importable from {site_dir()}: {tail[-300:]}"
+            )
             return {"CANCELLED"}
-        self.report({"INFO"}, f"torch {version} is installed ({location}): fitting and training are available")
+        self.report(
+            {"INFO"}, f"{self.package} {version} is installed ({location}): {NEEDED_FOR[self.package]} available"
+        )
         return {"FINISHED"}
 
     def execute(self, context):  # blocking: scripts and background mode
@@ -175,7 +216,7 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
             self._start()
         except OSError as e:
             type(self)._running = False
-            self.report({"ERROR"}, f"Could not run pip ({e}): {shlex.join(torch_install_command())}")
+            self.report({"ERROR"}, f"Could not run pip ({e}): {shlex.join(type(self).install_command())}")
             return {"CANCELLED"}
         wm = context.window_manager
         wm.progress_begin(0, 1)
@@ -190,12 +231,12 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
             self._start()
         except OSError as e:
             type(self)._running = False
-            self.report({"ERROR"}, f"Could not run pip ({e}): {shlex.join(torch_install_command())}")
+            self.report({"ERROR"}, f"Could not run pip ({e}): {shlex.join(type(self).install_command())}")
             return {"CANCELLED"}
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.25, window=context.window)
         wm.modal_handler_add(self)
-        self._status(context, "Installing torch: starting pip (Esc cancels)")
+        self._status(context, f"Installing {self.package}: starting pip (Esc cancels)")
         return {"RUNNING_MODAL"}
 
     def modal(self, context, event):
@@ -204,14 +245,14 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
             self._proc.wait()
             self._stop(context)
             type(self)._running = False
-            self.report({"WARNING"}, "torch installation cancelled")
+            self.report({"WARNING"}, f"{self.package} installation cancelled")
             return {"CANCELLED"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         rc = self._proc.poll()
         if rc is None:
             last = self._lines[-1] if self._lines else "starting pip"
-            self._status(context, f"Installing torch: {last[:120]} (Esc cancels)")
+            self._status(context, f"Installing {self.package}: {last[:120]} (Esc cancels)")
             return {"RUNNING_MODAL"}
         self._stop(context)
         return self._finish(context, rc)
@@ -229,13 +270,28 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
             area.tag_redraw()
 
 
+class SDVAE_OT_install_mediapipe(SDVAE_OT_install_torch):
+    bl_idname = "sdvae.install_mediapipe"
+    bl_label = "Install mediapipe"
+    bl_description = (
+        f"Download mediapipe {MEDIAPIPE_VERSION} with pip into this extension's own folder; automatic scan landmarks "
+        "need it (Fit to Scan with a landmarks file does not)"
+    )
+    _running = False
+    package = "mediapipe"
+
+    @staticmethod
+    def install_command() -> list[str]:
+        return mediapipe_install_command()
+
+
 def draw_dependencies(layout) -> None:
     """The preferences' dependency box: each package's version or "not installed", what it is for, and the torch
     install button (greyed out, with the reason, while online access is off)."""
     info = status()
     box = layout.box()
     box.label(text="Python packages", icon="SCRIPTPLUGINS")
-    for name in ("onnxruntime", "torch"):
+    for name in ("onnxruntime", "torch", "mediapipe"):
         pkg = info[name]
         col = box.column(align=True)
         if pkg["version"]:
@@ -252,4 +308,8 @@ def draw_dependencies(layout) -> None:
         if not info["online_access"]:
             box.label(text=OFFLINE_MESSAGE, icon="INFO")
         box.label(text=f"Or run: {torch['install']}")
+    mediapipe = info["mediapipe"]
+    if not mediapipe["version"]:
+        box.operator(SDVAE_OT_install_mediapipe.bl_idname, text=f"Install mediapipe {MEDIAPIPE_VERSION}", icon="IMPORT")
+        box.label(text=f"Or run: {mediapipe['install']}")
     box.label(text=f"Extension packages: {info['site_dir']}")
