@@ -47,6 +47,15 @@ class VIEW3D_PT_sdvae_face(_SDVAEPanel, bpy.types.Panel):
         layout.operator("sdvae.add_face", icon="USER")
         ob = _face(context)
         if ob is None:
+            active = context.active_object
+            if active is not None and active.type == "MESH":
+                from ..bridge.dependencies import fitting_missing
+
+                box = layout.box()
+                box.label(text=f"Scan: {active.name}", icon="MESH_DATA")
+                box.operator("sdvae.fit_scan", icon="MOD_SHRINKWRAP")
+                for line in fitting_missing():
+                    box.label(text=line, icon="ERROR")
             layout.label(text="Select an SDVAE face", icon="INFO")
             return
         props = ob.sdvae
