@@ -76,9 +76,11 @@ class FitJob:
         self._thread.join(timeout)
 
 
-def remove_face(ob) -> None:
-    """Remove a face object and the data made for it (mesh, detail and source images, texture)."""
+def remove_face(ob, materials_before: set[str] | None = None) -> None:
+    """Remove a face object and the data made for it (mesh, detail and source images, texture, and the preview
+    materials that did not exist before, when `materials_before` names those that did)."""
     mesh = ob.data
+    materials = [m for m in (mesh.materials if mesh is not None else ()) if m is not None]
     images = [ob.sdvae.image, ob.sdvae.source_map]
     textures = [m.texture for m in ob.modifiers if m.type == "DISPLACE" and m.texture is not None]
     bpy.data.objects.remove(ob)
@@ -90,6 +92,10 @@ def remove_face(ob) -> None:
     for img in images:
         if img is not None and img.users == 0:
             bpy.data.images.remove(img)
+    if materials_before is not None:
+        for mat in {m.name: m for m in materials}.values():
+            if mat.name not in materials_before and mat.users == 0:
+                bpy.data.materials.remove(mat)
 
 
 def scan_detail_map(fit) -> np.ndarray:
@@ -108,6 +114,9 @@ def create_fitted_face(context, model, fit, scan_ob, *, checkpoint: str = "defau
     """
     name = name or f"{scan_ob.name} SDVAE"
     size = int(np.shape(fit.fitted_map_mm)[0])
+    materials_before = {m.name for m in bpy.data.materials}
+    view_layer = context.view_layer
+    active, selected = view_layer.objects.active, list(view_layer.objects.selected)
     ob = face_object.build_face_object(
         context, model, name=name, level=level, map_size=size, identity=np.asarray(fit.identity, np.float32)
     )
@@ -128,6 +137,9 @@ def create_fitted_face(context, model, fit, scan_ob, *, checkpoint: str = "defau
         props.live = True
         live.refresh(ob, force=True)
     except BaseException:
-        remove_face(ob)
+        remove_face(ob, materials_before)
+        for o in selected:
+            o.select_set(True)
+        view_layer.objects.active = active
         raise
     return ob

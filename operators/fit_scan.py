@@ -65,13 +65,14 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
         from ..bridge import assets, dependencies, scan_fit, scan_render
         from ..sdvae_addon.errors import MissingDependencyError
         from ..sdvae_addon.fit import scan as core
+        from ..sdvae_addon.fit.mesh import clean_scan
 
         missing = [m for m in dependencies.fitting_missing() if self.landmarks_file or not m.startswith("mediapipe")]
         if missing:
             raise MissingDependencyError("Fit to Scan: " + "; ".join(missing))
         ob = context.active_object
         vertices, faces = scan_fit.evaluated_scan_arrays(context, ob)
-        scan = core.clean_scan(vertices, faces, name=ob.name, units=self.units)
+        scan = clean_scan(vertices, faces, name=ob.name, units=self.units)
         model = assets.face_model(context)
         if self.landmarks_file:
             from ..sdvae_addon.fit.landmark_io import read_landmarks
