@@ -43,6 +43,7 @@ HYPOTHESES_PER_STAGE = 6  # views landmarked per search stage (best detector sco
 COARSE_TRIM = 0.4  # a search view's pose comes from the 60 % of landmarks that fit best (profiles hide the rest)
 COARSE_MIN_FACING = 0.0  # a search view may see the face from the side: the frontal re-render fixes that
 FINAL_TRIM = 0.15  # the frontal view's pose: from the 85 % of landmarks that fit best
+MIN_HIT_COS = 0.2  # a landmark whose ray grazes the surface (beyond 78°) is dropped: its depth is unreliable
 OUTLIER_CM = 2.0  # a lifted landmark this far from the fitted layout is dropped (found False)
 REFINEMENTS = 3  # search hypotheses refined at most, best score first
 REFINE_AGAIN_DEG = 8.0  # a frontal view whose landmarks turn the face by more than this is rendered again
@@ -248,10 +249,11 @@ class _Hypothesis:
 
 
 def lift(view: OrthoView, points_px: np.ndarray, vertices_view: np.ndarray, faces: np.ndarray):
-    """(K, 2) pixels -> ((K, 3) scan points, NaN on a miss; (K,) bool hit) by casting rays along -z in view space."""
+    """(K, 2) pixels -> ((K, 3) scan points, NaN on a miss; (K,) bool hit) by casting rays along -z in view space.
+    A grazing hit (|cos| of the ray against the surface below MIN_HIT_COS) counts as a miss."""
     xy = view.pixels_to_view_xy(points_px)
-    z = first_hits_along_minus_z(vertices_view, faces, xy)
-    hit = np.isfinite(z)
+    z, cos = first_hits_along_minus_z(vertices_view, faces, xy, return_cos=True)
+    hit = np.isfinite(z) & (cos >= MIN_HIT_COS)
     pts = np.full((len(xy), 3), np.nan)
     pts[hit] = view.to_scan(np.column_stack([xy[hit], z[hit]]))
     return pts, hit

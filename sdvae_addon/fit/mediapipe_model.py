@@ -69,6 +69,8 @@ def fetch_face_landmarker(from_file: str | os.PathLike | None = None, url: str =
     from ..facemodel.fetch import download
 
     target = installed_model()
+    if from_file is not None and not Path(from_file).expanduser().is_file():
+        raise AssetError(f"{Path(from_file).expanduser()}: file not found (expected MediaPipe's {MODEL_NAME})")
     if target.is_file() and not force and sha256_of(target) == MODEL_SHA256:
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -79,10 +81,7 @@ def fetch_face_landmarker(from_file: str | os.PathLike | None = None, url: str =
                 url, part, progress, offline_hint=f"`python -m sdvae_addon fetch mediapipe --from-file {MODEL_NAME}`"
             )
         else:
-            src = Path(from_file).expanduser()
-            if not src.is_file():
-                raise AssetError(f"{src}: file not found (expected MediaPipe's {MODEL_NAME})")
-            shutil.copyfile(src, part)
+            shutil.copyfile(Path(from_file).expanduser(), part)
         got = sha256_of(part)
         if got != MODEL_SHA256:
             raise AssetError(
