@@ -100,10 +100,8 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
         )  # fmt: skip
         for w in fit.warnings:
             self.report({"WARNING"}, w)
-        d = fit.report.get("scan_to_surface_mm", {})
-        after = d.get("after", d) if isinstance(d, dict) else {}
-        median = after.get("median") if isinstance(after, dict) else None
-        tail = f", scan to surface median {median:.2f} mm" if isinstance(median, float) else ""
+        after = (fit.report.get("scan_to_surface_mm") or {}).get("after_details") or {}
+        tail = f", scan to surface median {after['median']:.2f} mm" if "median" in after else ""
         self.report({"INFO"}, f"{face.name}: fitted to {scan_ob.name}, age {fit.age_years:.0f}{tail}")
         return {"FINISHED"}
 
