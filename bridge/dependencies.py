@@ -137,6 +137,16 @@ def status() -> dict:
     return out
 
 
+def status_text(context, text: str | None) -> None:
+    """Show `text` in the status bar (None clears it) and redraw, where there is a UI (the modal operators' line:
+    pip installs here, Fit to Scan)."""
+    workspace = getattr(context, "workspace", None)
+    if workspace is not None:
+        workspace.status_text_set(text)
+    for area in getattr(context.screen, "areas", ()):
+        area.tag_redraw()
+
+
 def _popen(cmd: list[str]) -> subprocess.Popen:
     flags = getattr(subprocess, "CREATE_NO_WINDOW", 0)  # no console window popping up on Windows
     env = dict(os.environ, PIP_DISABLE_PIP_VERSION_CHECK="1")
@@ -263,11 +273,7 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
 
     @staticmethod
     def _status(context, text):
-        workspace = getattr(context, "workspace", None)
-        if workspace is not None:
-            workspace.status_text_set(text)
-        for area in getattr(context.screen, "areas", ()):
-            area.tag_redraw()
+        status_text(context, text)
 
 
 class SDVAE_OT_install_mediapipe(SDVAE_OT_install_torch):

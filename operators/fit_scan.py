@@ -7,6 +7,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import EnumProperty, IntProperty, StringProperty
 
+from ..bridge.dependencies import status_text
 from ..sdvae_addon.errors import SdvaeError
 
 _UNITS = (
@@ -175,8 +176,4 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
 
     @staticmethod
     def _status(context, text):
-        workspace = getattr(context, "workspace", None)
-        if workspace is not None:
-            workspace.status_text_set(text)
-        for area in getattr(context.screen, "areas", ()):
-            area.tag_redraw()
+        status_text(context, text)

@@ -50,13 +50,10 @@ def _scan_object(model, vertices_cm, similarity, name="Scan"):
 
 
 def _evaluated_local(ob):
-    dg = bpy.context.evaluated_depsgraph_get()
-    oe = ob.evaluated_get(dg)
-    me = oe.to_mesh()
-    co = np.empty(len(me.vertices) * 3, np.float32)
-    me.vertices.foreach_get("co", co)
-    oe.to_mesh_clear()
-    return co.reshape(-1, 3).astype(np.float64)
+    """(N, 3) the evaluated mesh's local coordinates (the bridge's reader; the fit's input is checked against the
+    original mesh plus LIFT, independently of it)."""
+    scan_fit = importlib.import_module("bl_ext.user_default.sdvae.bridge.scan_fit")
+    return scan_fit.evaluated_scan_arrays(bpy.context, ob)[0]
 
 
 def _errors():
