@@ -62,13 +62,15 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
     # --- the three steps: prepare (main thread), fit (any thread), finish (main thread) ------------------------
 
     def _prepare(self, context):
-        """The scan as arrays, its landmarks, and the fit as a callable (progress=, cancel=) -> ScanFit."""
+        """The scan as arrays, its landmarks, and the fit as a callable (progress=, cancel=) -> ScanFit. Detecting
+        landmarks renders, so it runs here in the main thread (a few seconds, the progress bar's first 10 %)."""
         from ..bridge import assets, dependencies, scan_fit, scan_render
         from ..sdvae_addon.errors import MissingDependencyError
         from ..sdvae_addon.fit import scan as core
         from ..sdvae_addon.fit.mesh import clean_scan
 
-        missing = [m for m in dependencies.fitting_missing() if self.landmarks_file or not m.startswith("mediapipe")]
+        # torch always; mediapipe only for automatic landmarks
+        missing = [m for m in dependencies.fitting_missing() if not (self.landmarks_file and m.startswith("mediapipe"))]
         if missing:
             raise MissingDependencyError("Fit to Scan: " + "; ".join(missing))
         ob = context.active_object
@@ -82,7 +84,10 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
         else:
             from ..sdvae_addon.fit.landmarks import detect_scan_landmarks
 
-            found = detect_scan_landmarks(scan, renderer=scan_render.render_views)
+            wm = context.window_manager
+            found = detect_scan_landmarks(
+                scan, renderer=scan_render.render_views, progress=lambda _, f: wm.progress_update(int(10 * f))
+            )
             landmarks = found.points
         checkpoint, iterations, units = self.checkpoint or "default", self.iterations or None, self.units
 
@@ -111,7 +116,7 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
         wm.progress_begin(0, 100)
         try:
             scan_ob, model, fit = self._prepare(context)
-            result = fit(progress=lambda stage, f: wm.progress_update(int(100 * f)))
+            result = fit(progress=lambda stage, f: wm.progress_update(10 + int(90 * f)))
             return self._finish(context, scan_ob, model, result)
         except SdvaeError as e:
             self.report({"ERROR"}, str(e))
@@ -123,13 +128,17 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
         from ..bridge.scan_fit import FitJob
 
         wm = context.window_manager
+        wm.progress_begin(0, 100)
         try:
             self._scan, self._model, fit = self._prepare(context)
         except SdvaeError as e:
+            wm.progress_end()
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
+        except BaseException:
+            wm.progress_end()
+            raise
         self._job = FitJob(fit).start()
-        wm.progress_begin(0, 100)
         self._timer = wm.event_timer_add(0.2, window=context.window)
         wm.modal_handler_add(self)
         self._status(context, "Fitting: starting (Esc cancels)")
@@ -144,7 +153,7 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         if not job.done:
-            context.window_manager.progress_update(int(100 * job.fraction))
+            context.window_manager.progress_update(10 + int(90 * job.fraction))
             self._status(context, f"Fitting: {job.stage} {100 * job.fraction:.0f} % (Esc cancels)")
             return {"RUNNING_MODAL"}
         self._stop(context)

@@ -247,7 +247,21 @@ def test_automatic_landmarks_in_blender(scene_with_scan, fake_core, addon, ict_m
     assert len(bpy.data.scenes) == before_scenes  # the renders' scene is gone
 
 
-def test_poll_says_why(clean_scene, addon):
+def test_poll_and_missing_dependencies_say_why(scene_with_scan, addon, ict_model, tmp_path, monkeypatch):
+    ob, _ = scene_with_scan
+    path = _landmarks_file(tmp_path, ob, ict_model)
+    deps = addon.bridge.dependencies
+    real = deps._installed
+    before = _counts()
+    monkeypatch.setattr(deps, "_installed", lambda m: (None, None) if m == "mediapipe" else real(m))
+    with pytest.raises(RuntimeError, match="mediapipe is not installed .*automatic scan landmarks"):
+        bpy.ops.sdvae.fit_scan()
+    monkeypatch.setattr(deps, "_installed", lambda m: (None, None) if m == "torch" else real(m))
+    with pytest.raises(RuntimeError, match=r"torch is not installed \(needed for fitting"):
+        bpy.ops.sdvae.fit_scan(landmarks_file=str(path))  # a landmarks file needs no mediapipe, but torch
+    assert _counts() == before
+    ob.select_set(False)
+    bpy.context.view_layer.objects.active = None
     assert not bpy.ops.sdvae.fit_scan.poll()  # nothing selected
     bpy.ops.sdvae.add_face()
     assert not bpy.ops.sdvae.fit_scan.poll()  # an SDVAE face is not a scan

@@ -315,8 +315,8 @@ def detect_scan_landmarks(scan, *, renderer: Renderer | None = None, model_path=
                           table: LandmarkTable | None = None, progress=None) -> ScanLandmarks:  # fmt: skip
     """The 68 landmarks of the face in `scan` (`.vertices` (N, 3), `.faces` (F, 3) or None), in its space.
 
-    Raises LandmarkError (no face found, or a point cloud) with what to do instead. `progress(fraction)` is called
-    as views are rendered.
+    Raises LandmarkError (no face found, or a point cloud) with what to do instead. `progress("landmarks",
+    fraction)` is called as views are rendered (the fit's progress signature).
     """
     t0 = time.perf_counter()
     vertices, faces = _check_scan(scan)
@@ -333,7 +333,7 @@ def detect_scan_landmarks(scan, *, renderer: Renderer | None = None, model_path=
                     scored.append((finder.score(img), view.rolled(k), img))
             tried += len(scored)
             if progress:
-                progress(0.35 * (stage + 1))
+                progress("landmarks", 0.35 * (stage + 1))
             scored.sort(key=lambda c: -c[0])
             best_score = max(best_score, scored[0][0])
             coarse = []
@@ -355,7 +355,7 @@ def detect_scan_landmarks(scan, *, renderer: Renderer | None = None, model_path=
             f"frontal re-renders; best face-detector score {best_score:.2f}); {NO_FACE_ADVICE}"
         )
     if progress:
-        progress(1.0)
+        progress("landmarks", 1.0)
     return ScanLandmarks(
         points=answer.points,
         found=answer.found,
