@@ -215,9 +215,27 @@ class SDVAE_AddonPreferences(bpy.types.AddonPreferences):
         row = layout.row()
         row.operator("sdvae.get_face_model", text="Install from Archive...", icon="FILE_ARCHIVE")
         row.operator("sdvae.get_face_model", text="Download", icon="URL").download = True
+        draw_mediapipe_model(layout)
         from .dependencies import draw_dependencies
 
         draw_dependencies(layout)
+
+
+def draw_mediapipe_model(layout) -> None:
+    """Where MediaPipe's face landmarker bundle is (automatic scan landmarks), or the buttons that get it."""
+    from ..sdvae_addon.fit.mediapipe_model import locate_face_landmarker
+
+    try:
+        layout.label(text=f"MediaPipe face landmarker: {locate_face_landmarker()}", icon="CHECKMARK")
+        return
+    except SdvaeError:
+        pass
+    layout.label(text="MediaPipe face landmarker not installed: needed for automatic scan landmarks", icon="ERROR")
+    row = layout.row()
+    op = row.operator("sdvae.get_face_model", text="Install from File...", icon="FILE")
+    op.asset = "mediapipe"
+    op = row.operator("sdvae.get_face_model", text="Download", icon="URL")
+    op.asset, op.download = "mediapipe", True
 
 
 classes = (SDVAE_PG_float, SDVAE_PG_object, SDVAE_AddonPreferences)

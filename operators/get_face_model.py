@@ -1,9 +1,10 @@
-"""Get ICT-FaceKit: install a verified copy into the user cache from an archive on disk, or download it."""
+"""Get an asset: ICT-FaceKit or MediaPipe's face landmarker, a verified copy into the user cache from a file on disk,
+or downloaded."""
 
 from __future__ import annotations
 
 import bpy
-from bpy.props import BoolProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..sdvae_addon.errors import SdvaeError
 
@@ -17,6 +18,15 @@ class SDVAE_OT_get_face_model(bpy.types.Operator):
     )
     bl_options = {"REGISTER"}
 
+    asset: EnumProperty(
+        name="Asset",
+        items=(
+            ("ict-facekit", "ICT-FaceKit", "The face model (every file checked against the pinned commit)"),
+            ("mediapipe", "MediaPipe Face Landmarker", "face_landmarker.task for automatic scan landmarks (SHA-256)"),
+        ),
+        default="ict-facekit",
+        options={"HIDDEN", "SKIP_SAVE"},
+    )
     filepath: StringProperty(
         name="Archive",
         subtype="FILE_PATH",
@@ -33,20 +43,27 @@ class SDVAE_OT_get_face_model(bpy.types.Operator):
     def invoke(self, context, event):
         if self.download:
             return self.execute(context)
+        if self.asset == "mediapipe":
+            self.filter_glob = "*.task"
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
         from ..bridge import assets
         from ..sdvae_addon.facemodel.fetch import fetch_ict_facekit
+        from ..sdvae_addon.fit.mediapipe_model import fetch_face_landmarker
 
+        what, fetch, file = {
+            "ict-facekit": ("ICT-FaceKit", fetch_ict_facekit, "ICT-FaceKit archive"),
+            "mediapipe": ("MediaPipe's face landmarker", fetch_face_landmarker, "face_landmarker.task"),
+        }[self.asset]
         if self.download:
             self.filepath = ""
         if not self.filepath and not bpy.app.online_access:
             self.report(
                 {"ERROR"},
-                "Online access is off: allow it in Preferences > System > Network, or choose the ICT-FaceKit "
-                "archive you have on disk",
+                f"Online access is off: allow it in Preferences > System > Network, or choose the {file} you have "
+                "on disk",
             )
             return {"CANCELLED"}
         wm = context.window_manager
@@ -57,12 +74,12 @@ class SDVAE_OT_get_face_model(bpy.types.Operator):
                 wm.progress_update(int(100 * done / total))
 
         try:
-            path = fetch_ict_facekit(from_file=self.filepath or None, progress=progress)
+            path = fetch(from_file=self.filepath or None, progress=progress)
         except SdvaeError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         finally:
             wm.progress_end()
         assets.clear()
-        self.report({"INFO"}, f"ICT-FaceKit installed and verified at {path}")
+        self.report({"INFO"}, f"{what} installed and verified at {path}")
         return {"FINISHED"}

@@ -53,9 +53,12 @@ class VIEW3D_PT_sdvae_face(_SDVAEPanel, bpy.types.Panel):
 
                 box = layout.box()
                 box.label(text=f"Scan: {active.name}", icon="MESH_DATA")
+                from ..bridge.properties import draw_mediapipe_model
+
                 box.operator("sdvae.fit_scan", icon="MOD_SHRINKWRAP")
                 for line in fitting_missing():
                     box.label(text=line, icon="ERROR")
+                draw_mediapipe_model(box)
             layout.label(text="Select an SDVAE face", icon="INFO")
             return
         props = ob.sdvae

@@ -265,3 +265,38 @@ def test_poll_and_missing_dependencies_say_why(scene_with_scan, addon, ict_model
     assert not bpy.ops.sdvae.fit_scan.poll()  # nothing selected
     bpy.ops.sdvae.add_face()
     assert not bpy.ops.sdvae.fit_scan.poll()  # an SDVAE face is not a scan
+
+
+class _Layout:
+    """Records what a draw function puts on a layout."""
+
+    def __init__(self):
+        self.lines = []
+
+    def row(self):
+        return self
+
+    def label(self, text="", icon="NONE"):
+        self.lines.append(("label", text, icon))
+
+    def operator(self, idname, text="", icon="NONE"):
+        self.lines.append(("operator", idname, text))
+        return types.SimpleNamespace()
+
+
+def test_get_the_mediapipe_model_from_blender(clean_scene, addon, tmp_path, monkeypatch):
+    from conftest import MEDIAPIPE_MODEL
+
+    if not MEDIAPIPE_MODEL.exists():
+        pytest.skip("no MediaPipe bundle in ../shared")
+    monkeypatch.setenv("SDVAE_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("SDVAE_MEDIAPIPE_MODEL", raising=False)
+    layout = _Layout()
+    addon.bridge.properties.draw_mediapipe_model(layout)
+    assert layout.lines[0][2] == "ERROR" and ("operator", "sdvae.get_face_model", "Download") in layout.lines
+    assert bpy.ops.sdvae.get_face_model(asset="mediapipe", filepath=str(MEDIAPIPE_MODEL)) == {"FINISHED"}
+    installed = tmp_path / "mediapipe" / "face_landmarker.task"
+    assert installed.read_bytes() == MEDIAPIPE_MODEL.read_bytes()
+    layout = _Layout()
+    addon.bridge.properties.draw_mediapipe_model(layout)
+    assert layout.lines == [("label", f"MediaPipe face landmarker: {installed}", "CHECKMARK")]
