@@ -29,6 +29,9 @@ def test_zip_contents(extension_zip):
         "operators/add_face.py",
         "panels/sidebar.py",
         "bridge/face_object.py",
+        "bridge/scan_render.py",  # automatic scan landmarks render inside Blender ...
+        "sdvae_addon/fit/mediapipe_to_ict68.json",  # ... and need the committed table
+        "operators/fit_scan.py",
     ):
         assert required in names, required
     for name in names:
