@@ -302,25 +302,9 @@ def test_get_the_mediapipe_model_from_blender(clean_scene, addon, tmp_path, monk
     assert layout.lines == [("label", f"MediaPipe face landmarker: {installed}", "CHECKMARK")]
 
 
-class _Recorder:
-    """Any layout call is recorded; every call returns another recorder (rows, boxes, operator properties)."""
-
-    def __init__(self, log):
-        self.log = log
-
-    def __getattr__(self, name):
-        def call(*args, **kwargs):
-            self.log.append((name, args, kwargs))
-            return _Recorder(self.log)
-
-        return call
-
-    def __setattr__(self, name, value):
-        if name == "log":
-            object.__setattr__(self, name, value)
-
-
 def test_sidebar_offers_fit_to_scan_on_a_scan(scene_with_scan):
+    from test_blender_face import _Recorder  # records every layout call
+
     log = []
     bpy.types.VIEW3D_PT_sdvae_face.draw(type("P", (), {"layout": _Recorder(log)})(), bpy.context)
     assert ("operator", ("sdvae.fit_scan",), {"icon": "MOD_SHRINKWRAP"}) in log
