@@ -37,6 +37,7 @@ NUM_LANDMARKS = 68
 SIZE_PX = 512
 FACE_HALF_EXTENT_CM = 15.0  # the refined view frames the face ±15 cm around its landmarks' centre
 MAX_RESIDUAL_CM = 1.2  # plausibility: RMS distance to the model's landmark layout after a similarity fit
+MAX_FINAL_RESIDUAL_CM = 1.0  # the same for the frontal view (measured on faces: 0.3-0.6 cm)
 MIN_FACING = 0.5  # plausibility: cos(angle) between the face's forward axis and the direction to the camera
 MIN_FOUND = 48  # plausibility: landmarks whose ray hit the scan
 HYPOTHESES_PER_STAGE = 6  # views landmarked per search stage (best detector scores first)
@@ -243,8 +244,8 @@ class _Hypothesis:
     residual_cm: float  # RMS over the inliers of the similarity fit (all found points when `trim` is 0)
     facing: float
 
-    def plausible(self, min_facing: float = MIN_FACING) -> bool:
-        return (self.found.sum() >= MIN_FOUND and self.residual_cm <= MAX_RESIDUAL_CM and self.facing >= min_facing
+    def plausible(self, min_facing: float = MIN_FACING, max_residual_cm: float = MAX_RESIDUAL_CM) -> bool:
+        return (self.found.sum() >= MIN_FOUND and self.residual_cm <= max_residual_cm and self.facing >= min_facing
                 and self.similarity[0] > 0)  # fmt: skip
 
 
@@ -370,20 +371,32 @@ def detect_scan_landmarks(scan, *, renderer: Renderer | None = None, model_path=
 
 def _refine(h: _Hypothesis, vertices, faces, table, render, finder, size_px) -> tuple[_Hypothesis | None, int]:
     """Re-render from the face's frontal, upright direction as `h` estimates it (again when that moves it more than
-    REFINE_AGAIN_DEG); the last plausible frontal hypothesis, or None. Also returns the number of renders."""
+    REFINE_AGAIN_DEG); the last plausible frontal hypothesis, or None. Also returns the number of renders.
+
+    The picture is also tried turned upside down: an upside-down face can pass for an upright one to MediaPipe
+    (eyes where the mouth is), and a search view may have given the pose that way round. Of the two, the one that
+    fits the model's layout better wins.
+    """
     answer, n = None, 0
     for _ in range(2):
         view = frontal_view(h.similarity, table, size_px)
         (picture,) = render(vertices, faces, [view], size_px)
         n += 1
-        score = finder.score(picture)
-        px = finder.landmarks_px(picture) if score > 0 else None
-        new = _hypothesis(view, score, px, vertices, faces, table) if px is not None else None
-        if new is None or not new.plausible():
+        best = None
+        for k in (0, 2):
+            img = np.rot90(picture, k)
+            score = finder.score(img)
+            px = finder.landmarks_px(img) if score > 0 else None
+            new = _hypothesis(view.rolled(k), score, px, vertices, faces, table) if px is not None else None
+            if new is not None and new.plausible(max_residual_cm=MAX_FINAL_RESIDUAL_CM):
+                if best is None or new.residual_cm < best.residual_cm:
+                    best = new
+        if best is None:
             break
-        answer = new
-        cos = (new.similarity[1] @ np.array([0.0, 0.0, 1.0])) @ view.direction
-        if cos >= np.cos(np.radians(REFINE_AGAIN_DEG)):
+        answer = best
+        # Upright and frontal: done. Turned (the flipped picture won, or the face moved): render from its pose.
+        cos = (best.similarity[1] @ np.array([0.0, 0.0, 1.0])) @ best.view.direction
+        if best.view.name == "frontal" and cos >= np.cos(np.radians(REFINE_AGAIN_DEG)):
             break
-        h = new
+        h = best
     return answer, n
