@@ -154,6 +154,24 @@ def test_ict_faces_in_any_pose_and_units(ict_model, case, units_per_cm, median_m
     assert got.model_to_scan[0] == pytest.approx(units_per_cm, rel=0.1)
 
 
+def test_a_pose_where_an_upside_down_face_passed_for_upright(ict_model):
+    """Regression: of 20 random poses (seed 123), the 11th was found upside down (eyes where the mouth is, 10 cm
+    off); the frontal re-render now also tries the picture turned over and keeps the better fit."""
+    need_mediapipe()
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(123)
+    for _ in range(11):  # the sweep's draws per case: identity, expression, rotation
+        ident = rng.normal(0, 1, 100).astype(np.float32)
+        expr = np.clip(rng.normal(0, 0.2, 53), 0, 1).astype(np.float32)
+        r = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
+    v = np.asarray(ict_model.vertices(ident, expr), np.float64) @ r.T
+    got = lm.detect_scan_landmarks(_scan(v, lm.model_render_triangles(ict_model)))
+    err_mm = np.linalg.norm(got.points - v[ict_model.landmark_vertices], axis=1)[got.found] * 10.0
+    assert np.median(err_mm) < 4.0  # 2.0 mm measured; 103 mm before
+    assert got.model_to_scan[1][:, 1] @ r[:, 1] > 0.95  # the face's up is the scan's
+
+
 def test_lee_perry_smith_scan():
     need_mediapipe()
     trimesh = pytest.importorskip("trimesh")
