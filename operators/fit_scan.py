@@ -172,6 +172,11 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
         if job.error is not None:
             raise job.error
         try:
+            self._scan.name  # noqa: B018 - raises ReferenceError when the scan was deleted while the fit ran
+        except ReferenceError:
+            self.report({"ERROR"}, "The scan object was deleted while it was being fitted: nothing was added")
+            return {"CANCELLED"}
+        try:
             return self._finish(context, self._scan, self._model, job.result)
         except SdvaeError as e:
             self.report({"ERROR"}, str(e))

@@ -214,7 +214,7 @@ def test_failed_fit_leaves_the_scene_as_it_was(scene_with_scan, fake_core, addon
 def test_cancelled_job_adds_nothing(scene_with_scan, addon, ict_model):
     ob, sim = scene_with_scan
     fn, _ = _fake_fit(ict_model, sim, addon.bridge.live.runtime("default").latent)
-    job = addon.bridge.scan_fit.FitJob(lambda **kw: fn(None, **kw))
+    job = importlib.import_module(addon.__name__ + ".bridge.scan_fit").FitJob(lambda **kw: fn(None, **kw))
     job.cancel()
     job.start().wait(10)
     assert job.done and type(job.error).__name__ == "FitCancelled" and job.result is None
@@ -226,9 +226,16 @@ def test_cancelled_job_adds_nothing(scene_with_scan, addon, ict_model):
     assert _counts() == before
     # The job reports progress as the fit goes.
     fn2, fit = _fake_fit(ict_model, sim, 8)
-    job = addon.bridge.scan_fit.FitJob(lambda **kw: fn2(None, **kw)).start()
+    job = importlib.import_module(addon.__name__ + ".bridge.scan_fit").FitJob(lambda **kw: fn2(None, **kw)).start()
     job.wait(10)
     assert job.done and job.error is None and job.result is fit and (job.stage, job.fraction) == ("fake", 1.0)
+    # The scan deleted while the fit ran: reported, nothing added.
+    op.reports.clear()
+    op._scan = ob
+    bpy.data.objects.remove(ob)
+    before = _counts()
+    assert addon.operators.fit_scan.SDVAE_OT_fit_scan.finish_job(op, bpy.context, job) == {"CANCELLED"}
+    assert op.reports[0][0] == {"ERROR"} and "deleted" in op.reports[0][1] and _counts() == before
 
 
 def test_automatic_landmarks_in_blender(scene_with_scan, fake_core, addon, ict_model):
