@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 TABLE_PATH = Path(__file__).with_name("mediapipe_to_ict68.json")
 NUM_LANDMARKS = 68
 SIZE_PX = 512
+SEARCH_SIZE_PX = 256  # the search views only give the pose: half the render time of 512²
 FACE_HALF_EXTENT_CM = 15.0  # the refined view frames the face ±15 cm around its landmarks' centre
 MAX_RESIDUAL_CM = 1.2  # plausibility: RMS distance to the model's landmark layout after a similarity fit
 MAX_FINAL_RESIDUAL_CM = 1.0  # the same for the frontal view (measured on faces: 0.3-0.6 cm)
@@ -44,7 +45,8 @@ HYPOTHESES_PER_STAGE = 6  # views landmarked per search stage (best detector sco
 COARSE_TRIM = 0.4  # a search view's pose comes from the 60 % of landmarks that fit best (profiles hide the rest)
 COARSE_MIN_FACING = 0.0  # a search view may see the face from the side: the frontal re-render fixes that
 FINAL_TRIM = 0.15  # the frontal view's pose: from the 85 % of landmarks that fit best
-MIN_HIT_COS = 0.2  # a landmark whose ray grazes the surface (beyond 78°) is dropped: its depth is unreliable
+MIN_HIT_COS = 0.2  # a jaw-line landmark whose ray grazes the surface (beyond 78°) is dropped: its depth is unreliable
+JAW_LINE = np.arange(68) < 17  # Multi-PIE 0-16
 OUTLIER_CM = 2.0  # a lifted landmark this far from the fitted layout is dropped (found False)
 REFINEMENTS = 3  # search hypotheses refined at most, best score first
 REFINE_AGAIN_DEG = 8.0  # a frontal view whose landmarks turn the face by more than this is rendered again
@@ -250,14 +252,14 @@ class _Hypothesis:
 
 
 def lift(view: OrthoView, points_px: np.ndarray, vertices_view: np.ndarray, faces: np.ndarray):
-    """(K, 2) pixels -> ((K, 3) scan points, NaN on a miss; (K,) bool hit) by casting rays along -z in view space.
-    A grazing hit (|cos| of the ray against the surface below MIN_HIT_COS) counts as a miss."""
+    """(K, 2) pixels -> ((K, 3) scan points, NaN on a miss; (K,) bool hit; (K,) |cos| of each ray against the
+    surface it hit, NaN on a miss) by casting rays along -z in view space."""
     xy = view.pixels_to_view_xy(points_px)
     z, cos = first_hits_along_minus_z(vertices_view, faces, xy, return_cos=True)
-    hit = np.isfinite(z) & (cos >= MIN_HIT_COS)
+    hit = np.isfinite(z)
     pts = np.full((len(xy), 3), np.nan)
     pts[hit] = view.to_scan(np.column_stack([xy[hit], z[hit]]))
-    return pts, hit
+    return pts, hit, cos
 
 
 def robust_similarity(model_cm: np.ndarray, points: np.ndarray, trim: float):
@@ -275,7 +277,9 @@ def robust_similarity(model_cm: np.ndarray, points: np.ndarray, trim: float):
 
 
 def _hypothesis(view, score, points_px, vertices, faces, table, trim: float = FINAL_TRIM) -> _Hypothesis | None:
-    pts, hit = lift(view, table.apply(points_px), view.to_view(vertices), faces)
+    pts, hit, cos = lift(view, table.apply(points_px), view.to_view(vertices), faces)
+    hit &= ~(JAW_LINE & (np.nan_to_num(cos) < MIN_HIT_COS))
+    pts[~hit] = np.nan
     if hit.sum() < 8:
         return None
     (s, r, t), _, rms_cm = robust_similarity(table.model_landmarks_cm[hit], pts[hit], trim)
@@ -326,9 +330,9 @@ def detect_scan_landmarks(scan, *, renderer: Renderer | None = None, model_path=
     tried, answer, best_score = 0, None, 0.0
     with FaceFinder(model_path) as finder:
         for stage in (0, 1):
-            views = search_views(vertices, stage, size_px)
+            views = search_views(vertices, stage, SEARCH_SIZE_PX)
             scored = []
-            for view, picture in zip(views, render(vertices, faces, views, size_px), strict=True):
+            for view, picture in zip(views, render(vertices, faces, views, SEARCH_SIZE_PX), strict=True):
                 for k in range(4):
                     img = np.rot90(picture, k)
                     scored.append((finder.score(img), view.rolled(k), img))
