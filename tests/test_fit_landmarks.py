@@ -123,8 +123,8 @@ def test_point_cloud_asks_for_a_landmarks_file():
         lm.detect_scan_landmarks(_scan(np.random.default_rng(0).normal(size=(100, 3)), None))
 
 
-# Measured with these seeds (README has more cases): neutral median 0.84 mm, p90 4.8 mm, 62 found; the random
-# identity + expression median 2.2 mm, p90 7.3 mm, 62 found (MediaPipe's own error on untextured renders: the chin
+# Measured with these seeds (README has more cases): neutral median 0.95 mm, p90 2.4 mm, 61 found; the random
+# identity + expression median 2.1 mm, p90 6.8 mm, 62 found (MediaPipe's own error on untextured renders: the chin
 # and jaw line are the worst; grazing jaw-line hits are dropped).
 @pytest.mark.parametrize(
     "case, units_per_cm, median_mm, p90_mm, min_found",
@@ -183,7 +183,7 @@ def test_lee_perry_smith_scan():
     p = got.points
     print(f"LeePerrySmith: found {got.found.sum()}, score {got.score:.2f}, residual {got.residual_cm:.2f} cm, "
           f"{got.seconds:.1f} s, {1 / s:.2f} cm per unit")  # fmt: skip
-    assert got.found.sum() >= 60 and got.residual_cm < 0.6
+    assert got.found.sum() >= 62 and got.residual_cm < 0.6  # 67 found, 0.29 cm measured
     up, fwd = r @ [0.0, 1.0, 0.0], r @ [0.0, 0.0, 1.0]
     # The scan is Y up, +Z forward: the face's axes agree with it.
     assert up[1] > 0.95 and fwd[2] > 0.9
