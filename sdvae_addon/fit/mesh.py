@@ -65,13 +65,17 @@ def load_scan(path, units: str = "auto") -> Scan:
     if not p.is_file():
         raise InputFileError(f"scan not found at {p}: give the path of an {'/'.join(FORMATS)} file")
     if p.suffix.lower() not in FORMATS:
-        raise InputFileError(f"{p.name}: unsupported scan format {p.suffix!r}; export it as one of {', '.join(FORMATS)}")
+        raise InputFileError(
+            f"{p.name}: unsupported scan format {p.suffix!r}; export it as one of {', '.join(FORMATS)}"
+        )
     import trimesh
 
     try:
         loaded = trimesh.load(str(p), process=False)
     except Exception as e:  # trimesh raises many types for a broken file; the message says which file and why
         raise InputFileError(f"cannot read scan {p}: {type(e).__name__}: {e}; check that the file is complete") from e
+    if p.suffix.lower() == ".stl" and isinstance(loaded, trimesh.Trimesh):
+        loaded.merge_vertices()  # STL stores three corners per triangle: weld them back into a mesh
     vertices, faces = _flatten(loaded, p)
     return clean_scan(vertices, faces, name=p.stem, units=units)
 
@@ -92,7 +96,9 @@ def _flatten(loaded, p: Path) -> tuple[np.ndarray, np.ndarray | None]:
             raise InputFileError(f"scan {p} holds no geometry: export the mesh or point cloud itself")
         if all(f is not None for _, f in parts):
             offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
-            return np.concatenate([v for v, _ in parts]), np.concatenate([f + o for (_, f), o in zip(parts, offsets)])
+            return np.concatenate([v for v, _ in parts]), np.concatenate(
+                [f + o for (_, f), o in zip(parts, offsets, strict=True)]
+            )
         return np.concatenate([v for v, _ in parts]), None  # mixed meshes and clouds: use the points
     if isinstance(loaded, trimesh.Trimesh):
         return np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)
@@ -144,12 +150,12 @@ def clean_scan(vertices, faces=None, name: str = "scan", units: str = "auto") ->
         raise InputFileError(
             f"scan {name} has {len(v)} usable points; a face needs at least {MIN_POINTS}: export the full mesh"
         )
-    extent = np.ptp(v, axis=0)
-    flat = np.sort(extent)
-    if flat[-1] <= 0 or flat[1] < 1e-6 * flat[-1]:
+    sv = np.linalg.svd(v[:: max(1, len(v) // 20000)] - v.mean(axis=0), compute_uv=False)
+    if sv[0] <= 0 or sv[2] < 1e-3 * sv[0]:
+        shape = "a point" if sv[0] <= 0 else "a line" if sv[1] < 1e-6 * sv[0] else "a plane"
         raise InputFileError(
-            f"scan {name} is degenerate (extent {extent.tolist()}: all points on a line or a point); a face scan "
-            "is a 3D surface"
+            f"scan {name} is degenerate: its points lie on {shape} (principal extents {sv.round(6).tolist()}); "
+            "a face scan is a curved 3D surface: check the export"
         )
     for n in notes:
         log.info("%s: %s", name, n)
