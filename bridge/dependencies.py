@@ -155,21 +155,13 @@ def _popen(cmd: list[str]) -> subprocess.Popen:
     )
 
 
-class SDVAE_OT_install_torch(bpy.types.Operator):
-    bl_idname = "sdvae.install_torch"
-    bl_label = "Install torch (CPU)"
-    bl_description = (
-        f"Download torch {TORCH_VERSION} (CPU build, a few hundred MB) with pip into this extension's own folder; "
-        "fitting and training need it, generating does not"
-    )
+class _PipInstall:
+    """pip into site_dir() in a subprocess: blocking from scripts, modal from a button (Esc cancels). Each operator
+    below sets `package` and `install_command`; a mixin, not a registered base class (Blender's RNA does not take
+    subclasses of a registered operator)."""
+
     bl_options = {"REGISTER"}
-
-    _running = False  # one install at a time, across instances
-    package = "torch"  # what this operator installs (SDVAE_OT_install_mediapipe: "mediapipe")
-
-    @staticmethod
-    def install_command() -> list[str]:
-        return torch_install_command()
+    package = ""
 
     @classmethod
     def poll(cls, context):
@@ -276,7 +268,22 @@ class SDVAE_OT_install_torch(bpy.types.Operator):
         status_text(context, text)
 
 
-class SDVAE_OT_install_mediapipe(SDVAE_OT_install_torch):
+class SDVAE_OT_install_torch(_PipInstall, bpy.types.Operator):
+    bl_idname = "sdvae.install_torch"
+    bl_label = "Install torch (CPU)"
+    bl_description = (
+        f"Download torch {TORCH_VERSION} (CPU build, a few hundred MB) with pip into this extension's own folder; "
+        "fitting and training need it, generating does not"
+    )
+    _running = False  # one install at a time, across instances
+    package = "torch"
+
+    @staticmethod
+    def install_command() -> list[str]:
+        return torch_install_command()
+
+
+class SDVAE_OT_install_mediapipe(_PipInstall, bpy.types.Operator):
     bl_idname = "sdvae.install_mediapipe"
     bl_label = "Install mediapipe"
     bl_description = (

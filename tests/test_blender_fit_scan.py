@@ -316,3 +316,25 @@ def test_sidebar_offers_fit_to_scan_on_a_scan(scene_with_scan):
     bpy.types.VIEW3D_PT_sdvae_face.draw(type("P", (), {"layout": _Recorder(log)})(), bpy.context)
     assert ("operator", ("sdvae.fit_scan",), {"icon": "MOD_SHRINKWRAP"}) in log
     assert any(c[0] == "label" and c[2].get("text") == "Scan: Scan" for c in log)
+
+
+def test_install_mediapipe_operator(clean_scene, addon, monkeypatch):
+    import sys
+
+    deps = addon.bridge.dependencies
+    system = bpy.context.preferences.system
+    online = system.use_online_access
+    try:
+        system.use_online_access = False
+        assert not bpy.ops.sdvae.install_mediapipe.poll()  # offline: greyed out
+        system.use_online_access = True
+        fail = [sys.executable, "-c", "import sys; print('no matching mediapipe'); sys.exit(1)"]
+        monkeypatch.setattr(deps, "mediapipe_install_command", lambda: fail)
+        with pytest.raises(RuntimeError, match=r"Installing mediapipe failed \(pip exit 1\).*no matching mediapipe"):
+            bpy.ops.sdvae.install_mediapipe()
+        monkeypatch.setattr(deps, "mediapipe_install_command", lambda: [sys.executable, "-c", "print('ok')"])
+        assert bpy.ops.sdvae.install_mediapipe() == {"FINISHED"}  # the venv's mediapipe is importable
+        cmd = deps._mediapipe_command("/x")
+        assert cmd[-2:] == ["mediapipe==1.2.3", f"numpy=={np.__version__}"] and cmd[4:6] == ["--target", "/x"]
+    finally:
+        system.use_online_access = online
