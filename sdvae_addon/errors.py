@@ -45,3 +45,7 @@ class FitCancelled(FitError):
 
 class ExportError(SdvaeError):
     """A batch export cannot start (frame range, output folder) or one of its frames failed."""
+
+
+class LandmarkError(FitError):
+    """Automatic landmarks failed (no face found on the scan, or nothing to render); the message says what to give."""
