@@ -279,7 +279,11 @@ def test_fit_errors_name_the_fix(ict_model, detail_model, synthetic, monkeypatch
 
     syn = synthetic
     kw = dict(face_model=ict_model, detail_model=detail_model, config=quick_config())
-    monkeypatch.setitem(sys.modules, "sdvae_addon.fit.landmarks", None)  # no automatic detection installed
+    # No automatic detection installed (a core without the landmarks module): the error says what to give.
+    import sdvae_addon.fit as fit_package
+
+    monkeypatch.delattr(fit_package, "landmarks", raising=False)
+    monkeypatch.setitem(sys.modules, "sdvae_addon.fit.landmarks", None)
     with pytest.raises(FitError, match="give a file of the 68 Multi-PIE landmarks .* --landmarks FILE"):
         fit_scan(syn.scan, **kw)
     far = syn.landmarks.copy()
