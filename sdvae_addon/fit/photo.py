@@ -1,0 +1,173 @@
+"""`fit-image`: a photo to a posed, lit face model (landmarks, pose, identity, expression, SH light), and what it
+writes: params.json, report.json, fitted.obj (camera space, cm) and overlay.png. Every file is written atomically.
+The detail step (paper eq. 15) is not in yet: the detail map of a photo fit is zero."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ShapeError
+from ..paths import atomic_path, atomic_write_text
+from .image import PhotoFace, PhotoLandmarker, expression_from_blendshapes, load_rgb
+from .image_fit import Camera, LandmarkFit, fit_landmarks_2d, posed_vertices, project
+from .image_light import Lighting, fit_lighting, shade, vertex_normals
+
+FILES = {"params": "params.json", "report": "report.json", "mesh": "fitted.obj", "overlay": "overlay.png"}
+DEFAULT_AGE = 40.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PhotoFitConfig:
+    focal_mm: float | None = None  # 36 mm-equivalent; None: 50 mm
+    age_years: float | None = None  # recorded for the detail step; None: DEFAULT_AGE
+    iterations: int = 60  # LBFGS iterations per shape round
+    min_face_px: float = 100.0
+    mediapipe_model: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class PhotoFit:
+    rgb: np.ndarray  # (H, W, 3) uint8 the upright photo
+    face: PhotoFace
+    landmark_fit: LandmarkFit
+    lighting: Lighting
+    vertices_cam: np.ndarray  # (V, 3) float64 camera space, cm
+    expression_init: np.ndarray  # (E,) MediaPipe's scores mapped to ICT
+    age_years: float
+    report: dict
+    warnings: tuple[str, ...]
+
+
+def face_vertices(model) -> np.ndarray:
+    """The skin vertices the light is fitted on: the `face` part (no neck, ears' backs, eyes, mouth inside)."""
+    a, b = model.parts["face"]
+    return np.arange(a, b + 1)
+
+
+def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None) -> PhotoFit:
+    """Fit the face model to a photo: `source` is a path or an (H, W, 3) uint8 RGB array."""
+    from ..facemodel.ict import load_ict
+
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    model = model or load_ict()
+    what = str(source) if not isinstance(source, np.ndarray) else "the picture"
+    rgb = load_rgb(source) if not isinstance(source, np.ndarray) else source
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ShapeError(f"expected an (H, W, 3) uint8 picture, got {rgb.shape} {rgb.dtype}")
+    times["load"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with PhotoLandmarker(config.mediapipe_model, min_face_px=config.min_face_px) as finder:
+        face = finder(rgb, what)
+    times["landmarks"] = time.perf_counter() - t0
+    e0, _ = expression_from_blendshapes(face.blendshapes, model.expression_names)
+    camera = Camera.for_picture(rgb.shape[1], rgb.shape[0], config.focal_mm)
+    fit = fit_landmarks_2d(model, face.landmarks_px, camera, expression0=e0, landmark_vertices=None,
+                           iterations=config.iterations)  # fmt: skip
+    times.update({f"fit_{k}": v for k, v in fit.seconds.items()})
+    t0 = time.perf_counter()
+    verts = posed_vertices(model, fit)
+    lighting = fit_lighting(verts, model.topology.triangles(), rgb, camera, face_vertices(model))
+    times["lighting"] = time.perf_counter() - t0
+    age = DEFAULT_AGE if config.age_years is None else float(config.age_years)
+    report = {
+        "image": what,
+        "size_px": [int(rgb.shape[1]), int(rgb.shape[0])],
+        "faces_found": face.faces_found,
+        "face_width_px": face.face_width_px,
+        "landmark_rmse_px": {"before": fit.rmse_px_before, "after": fit.rmse_px},
+        "landmark_rmse_face_fraction": fit.rmse_px / face.face_width_px,
+        "lighting": {"visible_vertices": int(lighting.visible.sum()), "used_vertices": int(lighting.used.sum()),
+                     "rmse_linear_constant_albedo": lighting.rmse_constant_albedo,
+                     "rmse_linear": lighting.rmse},  # fmt: skip
+        "time_s": times,
+        "total_s": float(sum(times.values())),
+        "stages_missing": ["detail (paper eq. 15): the detail map is zero"],
+    }
+    return PhotoFit(rgb, face, fit, lighting, verts, e0, age, report, face.warnings)
+
+
+def params_dict(fit: PhotoFit, expression_names) -> dict:
+    lf = fit.landmark_fit
+    from .image_fit import _axis_angle
+
+    return {
+        "identity": lf.identity.tolist(),
+        "expression": dict(zip(expression_names, lf.expression.tolist(), strict=True)),
+        "expression_init_mediapipe": dict(zip(expression_names, fit.expression_init.tolist(), strict=True)),
+        "pose": {"rotation": lf.rotation.tolist(), "axis_angle_rad": _axis_angle(lf.rotation).tolist(),
+                 "translation_cm": lf.translation_cm.tolist()},  # fmt: skip
+        "camera": lf.camera.as_dict(),
+        "sh": {"coefficients": fit.lighting.sh.tolist(), "order": "DECA add_SHlight: 1, x, y, z, xy, xz, yz, "
+               "x²-y², 3z²-1 (times its constants); rows basis, columns R G B; linear colour; normals in camera "
+               "space"},  # fmt: skip
+        "age_years": fit.age_years,
+        "landmarks_px": fit.face.landmarks_px.tolist(),
+        "convention": "x_cam = rotation @ x_model_cm + translation_cm; camera looks along -z, y up; "
+        "u = cx + f x / -z, v = cy - f y / -z (pixels, y down)",
+    }
+
+
+def render_overlay(fit: PhotoFit, triangles: np.ndarray, alpha: float = 0.6) -> np.ndarray:
+    """(H, W, 3) uint8: the fitted face shaded by its SH light (grey albedo), painted far to near over the photo,
+    the detected landmarks in green and the fitted ones in red."""
+    from PIL import Image, ImageDraw
+
+    cam = fit.landmark_fit.camera
+    v = fit.vertices_cam
+    px = project(v, cam)
+    n = vertex_normals(v, triangles)
+    face = fit.lighting.visible | fit.lighting.used
+    keep = triangles[face[triangles].all(1)]
+    fn = n[keep].mean(1)
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    lum = shade(fn, fit.lighting.sh).clip(0, None)
+    lum = lum / max(np.quantile(lum.mean(1), 0.98), 1e-6)
+    colour = (np.clip(lum, 0, 1) ** (1 / 2.2) * 230).astype(np.uint8)
+    order = np.argsort(v[keep].mean(1)[:, 2])  # most negative z (farthest) first
+    layer = Image.new("RGB", (cam.width, cam.height))
+    mask = Image.new("L", (cam.width, cam.height), 0)
+    draw, mdraw = ImageDraw.Draw(layer), ImageDraw.Draw(mask)
+    for i in order:
+        pts = [tuple(p) for p in px[keep[i]]]
+        draw.polygon(pts, fill=tuple(int(c) for c in colour[i]))
+        mdraw.polygon(pts, fill=255)
+    photo = Image.fromarray(fit.rgb)
+    out = Image.composite(Image.blend(photo, layer, alpha), photo, mask)
+    d = ImageDraw.Draw(out)
+    r = max(1.5, fit.face.face_width_px / 150)
+    for p, colour_ in ((fit.face.landmarks_px, (0, 255, 0)), (fit.landmark_fit.landmarks_px, (255, 0, 0))):
+        for x, y in p:
+            d.ellipse([x - r, y - r, x + r, y + r], fill=colour_)
+    return np.asarray(out)
+
+
+def write_photo_fit(fit: PhotoFit, out_dir, model=None) -> dict[str, Path]:
+    """Write params.json, report.json, fitted.obj and overlay.png into `out_dir`; returns their paths."""
+    from PIL import Image
+
+    from ..facemodel.ict import load_ict
+    from .output import write_obj
+
+    model = model or load_ict()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {k: out / v for k, v in FILES.items()}
+    t0 = time.perf_counter()
+    atomic_write_text(paths["params"], json.dumps(params_dict(fit, model.expression_names), indent=1))
+    write_obj(paths["mesh"], fit.vertices_cam, model.topology)
+    overlay = render_overlay(fit, model.topology.triangles())
+    buf = io.BytesIO()
+    Image.fromarray(overlay).save(buf, format="PNG")
+    with atomic_path(paths["overlay"]) as tmp:
+        Path(tmp).write_bytes(buf.getvalue())
+    report = dict(fit.report, warnings=list(fit.warnings), time_s=dict(fit.report["time_s"]))
+    report["time_s"]["write"] = time.perf_counter() - t0
+    atomic_write_text(paths["report"], json.dumps(report, indent=1))
+    return paths
