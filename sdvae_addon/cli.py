@@ -445,6 +445,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .fit.commands import add_parsers as add_fit_parsers  # light: the commands import their modules when run
 
     add_fit_parsers(sub, _whole)
+    from .fit.image_commands import add_parsers as add_image_parsers
+
+    add_image_parsers(sub, _whole)
     return ap
 
 

@@ -175,6 +175,4 @@ class PhotoLandmarker:
         if points.shape != (NUM_POINTS, 2):
             raise LandmarkError(f"MediaPipe gave {points.shape[0]} points, expected {NUM_POINTS}")
         scores = {c.category_name: float(c.score) for c in r.face_blendshapes[best]} if r.face_blendshapes else {}
-        for m in warnings:
-            log.warning(m)
         return PhotoFace(points, self.table.apply(points), scores, widths[best], len(faces), tuple(warnings))

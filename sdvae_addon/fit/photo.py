@@ -55,6 +55,7 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None) -> 
     from ..facemodel.ict import load_ict
 
     times: dict[str, float] = {}
+    cpu0 = time.process_time()
     t0 = time.perf_counter()
     model = model or load_ict()
     what = str(source) if not isinstance(source, np.ndarray) else "the picture"
@@ -88,6 +89,7 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None) -> 
                      "rmse_linear": lighting.rmse},  # fmt: skip
         "time_s": times,
         "total_s": float(sum(times.values())),
+        "cpu_s": time.process_time() - cpu0,  # wall time on a shared machine can be many times the CPU time
         "stages_missing": ["detail (paper eq. 15): the detail map is zero"],
     }
     return PhotoFit(rgb, face, fit, lighting, verts, e0, age, report, face.warnings)
