@@ -47,7 +47,7 @@ def test_load_modes(tmp_path):
     grey = load_rgb(_save(Image.fromarray(rgb).convert("L"), tmp_path / "g.png"))
     assert grey.shape == (20, 30, 3) and grey.dtype == np.uint8 and (grey[..., 0] == grey[..., 2]).all()
     rgba = np.dstack([rgb, np.where(np.arange(30) < 15, 255, 0)[None].repeat(20, 0).astype(np.uint8)])
-    got = load_rgb(_save(Image.fromarray(rgba, "RGBA"), tmp_path / "a.png"))
+    got = load_rgb(_save(Image.fromarray(rgba), tmp_path / "a.png"))
     assert (got[:, :15] == (200, 40, 10)).all() and (got[:, 15:] == 128).all()  # transparent: mid grey
     sixteen = (np.linspace(0, 65535, 30)[None].repeat(20, 0)).astype(np.uint16)
     got = load_rgb(_save(Image.fromarray(sixteen), tmp_path / "s.png"))
@@ -170,9 +170,17 @@ def test_visibility_on_a_sphere():
     normals = vertex_normals(n, tris)
     assert np.einsum("vd,vd->v", normals, n).min() > 0.99
     verts = n * 10 + [0, 0, -100]  # a 10 cm ball 1 m in front of the camera
-    vis = visible_vertices(verts, normals, Camera.for_picture(400, 400), np.arange(len(n)))
-    # from 100 cm the ball shows the cap with z > 10/100 (the silhouette), less the grazing 0.05 cut
-    assert vis[n[:, 2] > 0.2].mean() > 0.99 and not vis[n[:, 2] < 0].any()
+    cam = Camera.for_picture(400, 400)
+    vis = visible_vertices(verts, normals, cam, np.arange(len(n)))
+    # measured: all of the cap with n_z > 0.2 is kept, 51 % of 0.1-0.2 (grazing), nothing of the back
+    assert vis[n[:, 2] > 0.2].all() and not vis[n[:, 2] < 0].any()
+    # a 3 cm ball 20 cm nearer, on the axis, hides the first ball's centre from the camera
+    both = np.concatenate([verts, n * 3 + [0, 0, -80]])
+    vis = visible_vertices(both, np.concatenate([normals, normals]), cam, np.arange(2 * len(n)))
+    px = project(both[: len(n)], cam) - 200
+    hidden = (np.hypot(*px.T) < 0.8 * 3 / 80 * cam.focal_px) & (n[:, 2] > 0)
+    assert hidden.sum() > 20 and not vis[: len(n)][hidden].any()
+    assert vis[len(n) :][n[:, 2] > 0.2].all()
 
 
 # ---------------------------------------------------------------- real photos (MediaPipe)

@@ -179,7 +179,7 @@ def _fit(model, landmarks_px, camera, expression0, landmark_vertices, iterations
         rv = torch.tensor(_axis_angle(rotation_about_y(yaw)), dtype=dt, requires_grad=True)
         tr = torch.tensor([xy[0], xy[1], -depth], dtype=dt) - torch.tensor(rotation_about_y(yaw)) @ base.mean(0)
         tr = tr.clone().requires_grad_(True)
-        opt = torch.optim.LBFGS([rv, tr], lr=1, max_iter=40, line_search_fn="strong_wolfe")
+        opt = torch.optim.LBFGS([rv, tr], lr=1, max_iter=30, line_search_fn="strong_wolfe")
 
         def rigid(opt=opt, rv=rv, tr=tr):
             opt.zero_grad()
@@ -187,8 +187,7 @@ def _fit(model, landmarks_px, camera, expression0, landmark_vertices, iterations
             loss.backward()
             return loss
 
-        for _ in range(2):
-            opt.step(rigid)
+        opt.step(rigid)
         with torch.no_grad():
             loss = float(data_term(base @ rodrigues(rv).T + tr))
         if best is None or loss < best[0]:

@@ -69,13 +69,14 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 def visible_vertices(verts_cam: np.ndarray, normals_cam: np.ndarray, camera: Camera, candidates: np.ndarray,
                      cell_px: float = 2.0, depth_tol_cm: float = 0.3) -> np.ndarray:  # fmt: skip
     """(V,) bool: candidate vertices inside the picture, facing the camera, and not behind other candidates by more
-    than `depth_tol_cm` in a z-buffer of `cell_px` cells (vertex splats, no rasteriser)."""
+    than `depth_tol_cm` (plus the depth a slanted surface spans in a cell) in a z-buffer of `cell_px` cells (vertex splats, no rasteriser)."""
     v = np.asarray(verts_cam, dtype=np.float64)
     px = project(v, camera)
     to_cam = -v / np.linalg.norm(v, axis=1, keepdims=True)
     ok = np.zeros(len(v), dtype=bool)
     ok[candidates] = True
-    ok &= (normals_cam * to_cam).sum(1) > 0.05
+    facing = (normals_cam * to_cam).sum(1)
+    ok &= facing > 0.05
     ok &= (px[:, 0] >= 0) & (px[:, 0] < camera.width) & (px[:, 1] >= 0) & (px[:, 1] < camera.height)
     ok &= v[:, 2] < 0
     cand = np.asarray(candidates, dtype=np.int64)
@@ -87,7 +88,11 @@ def visible_vertices(verts_cam: np.ndarray, normals_cam: np.ndarray, camera: Cam
     zbuf = np.full(c.max() + 1 if len(c) else 1, np.inf)
     np.minimum.at(zbuf, c, depth)
     front = np.zeros(len(v), dtype=bool)
-    front[inside] = depth <= zbuf[c] + depth_tol_cm
+    # a cell spans cell_px · depth / f cm; a surface at angle a to the view changes depth by that · tan(a) in it
+    cell_cm = cell_px * depth / camera.focal_px
+    cos = np.clip(facing[inside], 0.05, 1.0)
+    tol = depth_tol_cm + np.minimum(2.0 * cell_cm * np.sqrt(1 - cos**2) / cos, 3.0)
+    front[inside] = depth <= zbuf[c] + tol
     return ok & front
 
 

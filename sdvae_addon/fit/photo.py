@@ -67,6 +67,10 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None) -> 
     with PhotoLandmarker(config.mediapipe_model, min_face_px=config.min_face_px) as finder:
         face = finder(rgb, what)
     times["landmarks"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    import torch  # noqa: F401  (its first import takes seconds: timed apart from the fit)
+
+    times["import_torch"] = time.perf_counter() - t0
     e0, _ = expression_from_blendshapes(face.blendshapes, model.expression_names)
     camera = Camera.for_picture(rgb.shape[1], rgb.shape[0], config.focal_mm)
     fit = fit_landmarks_2d(model, face.landmarks_px, camera, expression0=e0, landmark_vertices=None,
