@@ -14,8 +14,7 @@ from scipy.spatial.transform import Rotation
 from sdvae_addon.errors import InputFileError, LandmarkError, ShapeError
 from sdvae_addon.fit.image import expression_from_blendshapes, ict_expression_names_for, load_rgb
 from sdvae_addon.fit.image_fit import Camera, fit_landmarks_2d, project
-from sdvae_addon.fit.image_light import (SH_CONSTANTS, sh_basis, shade, solve_sh, vertex_normals,
-                                         visible_vertices)  # fmt: skip
+from sdvae_addon.fit.image_light import SH_CONSTANTS, sh_basis, shade, solve_sh, vertex_normals, visible_vertices
 
 PIL = pytest.importorskip("PIL")
 from PIL import Image  # noqa: E402
@@ -115,8 +114,10 @@ def test_landmark_fit_recovers_pose(ict_model, seed):
     fit = fit_landmarks_2d(m, lm, cam, expression0=e0)
     angle = np.degrees(Rotation.from_matrix(fit.rotation @ r.T).magnitude())
     depth_err = abs(fit.translation_cm[2] - t[2]) / -t[2]
-    print(f"seed {seed}: RMSE {fit.rmse_px_before:.2f} -> {fit.rmse_px:.2f} px, rotation {angle:.2f}°, "
-          f"depth {depth_err:.1%}, {fit.seconds}")
+    print(
+        f"seed {seed}: RMSE {fit.rmse_px_before:.2f} -> {fit.rmse_px:.2f} px, rotation {angle:.2f}°, "
+        f"depth {depth_err:.1%}, {fit.seconds}"
+    )
     # measured: 0.29 / 0.45 px, 0.16° / 0.54°, depth 0.5 % / 2.5 % (identity trades face size against depth)
     assert fit.rmse_px < 0.8 and fit.rmse_px < 0.3 * fit.rmse_px_before
     assert angle < 1.5 and depth_err < 0.05

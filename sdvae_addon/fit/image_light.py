@@ -69,7 +69,8 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 def visible_vertices(verts_cam: np.ndarray, normals_cam: np.ndarray, camera: Camera, candidates: np.ndarray,
                      cell_px: float = 2.0, depth_tol_cm: float = 0.3) -> np.ndarray:  # fmt: skip
     """(V,) bool: candidate vertices inside the picture, facing the camera, and not behind other candidates by more
-    than `depth_tol_cm` (plus the depth a slanted surface spans in a cell) in a z-buffer of `cell_px` cells (vertex splats, no rasteriser)."""
+    than `depth_tol_cm` (plus the depth a slanted surface spans in a cell) in a z-buffer of `cell_px` cells
+    (vertex splats, no rasteriser)."""
     v = np.asarray(verts_cam, dtype=np.float64)
     px = project(v, camera)
     to_cam = -v / np.linalg.norm(v, axis=1, keepdims=True)

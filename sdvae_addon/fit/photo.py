@@ -88,9 +88,12 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None) -> 
         "face_width_px": face.face_width_px,
         "landmark_rmse_px": {"before": fit.rmse_px_before, "after": fit.rmse_px},
         "landmark_rmse_face_fraction": fit.rmse_px / face.face_width_px,
-        "lighting": {"visible_vertices": int(lighting.visible.sum()), "used_vertices": int(lighting.used.sum()),
-                     "rmse_linear_constant_albedo": lighting.rmse_constant_albedo,
-                     "rmse_linear": lighting.rmse},  # fmt: skip
+        "lighting": {
+            "visible_vertices": int(lighting.visible.sum()),
+            "used_vertices": int(lighting.used.sum()),
+            "rmse_linear_constant_albedo": lighting.rmse_constant_albedo,
+            "rmse_linear": lighting.rmse,
+        },  # fmt: skip
         "time_s": times,
         "total_s": float(sum(times.values())),
         "cpu_s": time.process_time() - cpu0,  # wall time on a shared machine can be many times the CPU time
@@ -107,12 +110,18 @@ def params_dict(fit: PhotoFit, expression_names) -> dict:
         "identity": lf.identity.tolist(),
         "expression": dict(zip(expression_names, lf.expression.tolist(), strict=True)),
         "expression_init_mediapipe": dict(zip(expression_names, fit.expression_init.tolist(), strict=True)),
-        "pose": {"rotation": lf.rotation.tolist(), "axis_angle_rad": _axis_angle(lf.rotation).tolist(),
-                 "translation_cm": lf.translation_cm.tolist()},  # fmt: skip
+        "pose": {
+            "rotation": lf.rotation.tolist(),
+            "axis_angle_rad": _axis_angle(lf.rotation).tolist(),
+            "translation_cm": lf.translation_cm.tolist(),
+        },  # fmt: skip
         "camera": lf.camera.as_dict(),
-        "sh": {"coefficients": fit.lighting.sh.tolist(), "order": "DECA add_SHlight: 1, x, y, z, xy, xz, yz, "
-               "x²-y², 3z²-1 (times its constants); rows basis, columns R G B; linear colour; normals in camera "
-               "space"},  # fmt: skip
+        "sh": {
+            "coefficients": fit.lighting.sh.tolist(),
+            "order": "DECA add_SHlight: 1, x, y, z, xy, xz, yz, "
+            "x²-y², 3z²-1 (times its constants); rows basis, columns R G B; linear colour; normals in camera "
+            "space",
+        },  # fmt: skip
         "age_years": fit.age_years,
         "landmarks_px": fit.face.landmarks_px.tolist(),
         "convention": "x_cam = rotation @ x_model_cm + translation_cm; camera looks along -z, y up; "
