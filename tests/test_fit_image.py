@@ -118,7 +118,7 @@ def test_landmark_fit_recovers_pose(ict_model, seed):
         f"seed {seed}: RMSE {fit.rmse_px_before:.2f} -> {fit.rmse_px:.2f} px, rotation {angle:.2f}°, "
         f"depth {depth_err:.1%}, {fit.seconds}"
     )
-    # measured: 0.29 / 0.45 px, 0.16° / 0.54°, depth 0.5 % / 2.5 % (identity trades face size against depth)
+    # measured: 0.26 / 0.30 px, 0.12° / 0.41°, depth 0.6 % / 0.1 % (identity trades face size against depth)
     assert fit.rmse_px < 0.8 and fit.rmse_px < 0.3 * fit.rmse_px_before
     assert angle < 1.5 and depth_err < 0.05
     assert (fit.expression >= 0).all() and (fit.expression <= 1).all()
@@ -239,3 +239,14 @@ def test_group_photo_takes_the_largest_face(ict_model):
             finder(load_rgb(PHOTOS / "astronaut_eileen_collins.png"))
         with pytest.raises(LandmarkError, match="no face found"):
             finder(np.full((300, 300, 3), 128, np.uint8))
+
+
+def test_cli_bad_photo_writes_nothing(tmp_path, capsys):
+    from sdvae_addon.cli import main
+
+    (tmp_path / "bad.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    out = tmp_path / "out"
+    assert main(["fit-image", str(tmp_path / "bad.jpg"), "--out", str(out), "--age", "30"]) == 2
+    assert "not a readable picture" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(SystemExit):
+        main(["fit-image", str(tmp_path / "bad.jpg"), "--out", str(out), "--age", "300"])
