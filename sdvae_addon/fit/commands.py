@@ -7,7 +7,45 @@ import sys
 from pathlib import Path
 
 
+_BATCH_ONLY = {"index": "--index", "all": "--all", "force": "--force"}
+
+
 def cmd_fit_scan(args) -> int:
+    """`fit-scan SCAN` (one scan) or `fit-scan --folder DIR` (a folder of scans, one index per farm task)."""
+    from ..errors import SdvaeError
+
+    if args.scan and args.folder:
+        raise SdvaeError("fit-scan takes a SCAN file or --folder DIR (a folder of scans), not both")
+    if args.folder:
+        return _fit_folder(args)
+    if not args.scan:
+        raise SdvaeError("fit-scan needs a SCAN file, or --folder DIR to fit every scan in a folder")
+    given = [flag for k, flag in _BATCH_ONLY.items() if getattr(args, k) not in (None, False)]
+    if given:
+        raise SdvaeError(f"{', '.join(given)} belong(s) to the batch fit: add --folder DIR, or drop it")
+    return _fit_one(args)
+
+
+def _fit_folder(args) -> int:
+    from ..errors import SdvaeError
+    from .batch import run_folder
+
+    if args.landmarks:
+        raise SdvaeError(
+            "--landmarks is for one scan; with --folder put <stem>.landmarks.json (or .txt, .npy) beside each scan"
+        )
+    if args.index is not None and args.all:
+        raise SdvaeError("give --index I (one input, a farm task) or --all (every input), not both")
+    options = {"units": args.units, "iterations": args.iterations, "checkpoint": args.checkpoint}
+    s = run_folder(args.folder, args.out, index=args.index, options=options, force=args.force, log=_printer())
+    print(f"fit-scan --folder: {len(s['done'])} fitted, {len(s['skipped'])} skipped (verified), "
+          f"{len(s['failed'])} failed; summary {s['summary_file']}", file=sys.stderr)  # fmt: skip
+    if args.json:
+        print(json.dumps(s))
+    return 1 if s["failed"] else 0
+
+
+def _fit_one(args) -> int:
     from tqdm import tqdm
 
     from .landmark_io import read_landmarks
@@ -78,15 +116,25 @@ def add_parsers(sub, whole) -> None:
         "landmarks. Writes OUT/detailed.obj (scan space and unit), extracted_map.exr and fitted_map.exr (mm), "
         "mask.png, params.json and report.json.",
     )
-    p.add_argument("scan", help="the scan file")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("scan", nargs="?", help="the scan file (or --folder DIR)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (with --folder: OUT/<stem>/ per scan)")
     p.add_argument("--landmarks", metavar="FILE", help="68 landmarks in the scan's space (.txt, .npy or .json)")
     p.add_argument("--units", choices=("auto", "mm", "cm", "m", "face"), default="auto",
                    help="the scan's length unit (auto: guessed from the face's size; face: a scan without a real "
                    "unit, scaled by the face model)")  # fmt: skip
     p.add_argument("--checkpoint", default="default", help="detail model: a shipped name, .safetensors or run folder")
     p.add_argument("--iterations", type=whole(1), metavar="N", help="LBFGS iterations per stage (default: built in)")
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--json", action="store_true", help="print the report (with --folder: the summary) as JSON")
+    b = p.add_argument_group(
+        "batch fit (--folder)",
+        "Every scan file of DIR (not its subfolders) sorted by name; input I goes to OUT/<stem>/ with fit_done.json "
+        "(SHA-256 of input and outputs), so a rerun skips what verifies. Landmarks: <stem>.landmarks.json/.txt/.npy "
+        "beside a scan, else automatic. Summary: OUT/summaries/fit_all.json or fit_<I>.json; exit 1 if any failed.",
+    )
+    b.add_argument("--folder", metavar="DIR", help="fit every scan in this folder")
+    b.add_argument("--index", type=whole(0), metavar="I", help="fit only input I (0-based; one farm task each)")
+    b.add_argument("--all", action="store_true", help="fit every input (the default with --folder)")
+    b.add_argument("--force", action="store_true", help="refit inputs whose outputs already verify")
     p.set_defaults(func=cmd_fit_scan)
 
     p = sub.add_parser(
