@@ -6,8 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-
-_BATCH_ONLY = {"index": "--index", "all": "--all", "force": "--force"}
+_BATCH_ONLY = {"index": "--index", "all": "--all", "force": "--force", "list": "--list"}
 
 
 def cmd_fit_scan(args) -> int:
@@ -20,16 +19,30 @@ def cmd_fit_scan(args) -> int:
         return _fit_folder(args)
     if not args.scan:
         raise SdvaeError("fit-scan needs a SCAN file, or --folder DIR to fit every scan in a folder")
-    given = [flag for k, flag in _BATCH_ONLY.items() if getattr(args, k) not in (None, False)]
+    if not args.out:
+        raise SdvaeError("fit-scan needs --out DIR (the output folder)")
+    given = [flag for k, flag in _BATCH_ONLY.items() if _given(getattr(args, k))]
     if given:
         raise SdvaeError(f"{', '.join(given)} belong(s) to the batch fit: add --folder DIR, or drop it")
     return _fit_one(args)
 
 
+def _given(value) -> bool:
+    return value is not None and value is not False  # --index 0 is given
+
+
 def _fit_folder(args) -> int:
     from ..errors import SdvaeError
-    from .batch import run_folder
+    from .batch import list_scans, run_folder
 
+    if args.list:
+        scans = list_scans(args.folder)
+        for i, scan in enumerate(scans):
+            print(f"{i}\t{scan.name}")
+        print(f"Indices=0-{len(scans) - 1}", file=sys.stderr)
+        return 0
+    if not args.out:
+        raise SdvaeError("fit-scan --folder needs --out DIR (the output folder), or --list to list the inputs")
     if args.landmarks:
         raise SdvaeError(
             "--landmarks is for one scan; with --folder put <stem>.landmarks.json (or .txt, .npy) beside each scan"
@@ -117,7 +130,7 @@ def add_parsers(sub, whole) -> None:
         "mask.png, params.json and report.json.",
     )
     p.add_argument("scan", nargs="?", help="the scan file (or --folder DIR)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (with --folder: OUT/<stem>/ per scan)")
+    p.add_argument("--out", metavar="DIR", help="output folder (with --folder: OUT/<stem>/ per scan)")
     p.add_argument("--landmarks", metavar="FILE", help="68 landmarks in the scan's space (.txt, .npy or .json)")
     p.add_argument("--units", choices=("auto", "mm", "cm", "m", "face"), default="auto",
                    help="the scan's length unit (auto: guessed from the face's size; face: a scan without a real "
@@ -135,6 +148,7 @@ def add_parsers(sub, whole) -> None:
     b.add_argument("--index", type=whole(0), metavar="I", help="fit only input I (0-based; one farm task each)")
     b.add_argument("--all", action="store_true", help="fit every input (the default with --folder)")
     b.add_argument("--force", action="store_true", help="refit inputs whose outputs already verify")
+    b.add_argument("--list", action="store_true", help="print each input's index and name, fit nothing")
     p.set_defaults(func=cmd_fit_scan)
 
     p = sub.add_parser(

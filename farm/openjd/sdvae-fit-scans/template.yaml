@@ -1,8 +1,8 @@
 # SDVAE batch scan fitting as an Open Job Description job (what AWS Deadline Cloud runs): one task per scan of a
 # folder, the task parameter Index (INT) being the scan's position in the folder's name-sorted scan files, each task
 # running `python -m sdvae_addon fit-scan --folder ... --index I --out ...` into OUT/<stem>/. A rerun skips a scan
-# whose OUT/<stem>/fit_done.json verifies, so a requeued task resumes. List the indices with `ls`-order or
-# `python -m sdvae_addon fit-scan --folder DIR --out OUT --index 999` (the error names the range to submit).
+# whose OUT/<stem>/fit_done.json verifies, so a requeued task resumes. `fit-scan --folder DIR --list` prints
+# each input's index and the Indices value to submit (0-(N-1) for N scans).
 #   openjd check farm/openjd/sdvae-fit-scans/template.yaml
 #   openjd run farm/openjd/sdvae-fit-scans/template.yaml -p ScanFolder=/abs/scans -p OutputDir=/abs/out \
 #       -p Indices=0-9 -p SdvaeRoot=$PWD -p Python=$PWD/.venv/bin/python
