@@ -177,10 +177,12 @@ def test_cli_negative_index_refused_at_parsing(tmp_path):
     assert e.value.code == 2
 
 
-def test_openjd_check_validates_the_bundle():
-    pytest.importorskip("openjd.cli", reason="openjd-cli not installed")
-    out = subprocess.run([sys.executable, "-m", "openjd", "check", str(TEMPLATE)], capture_output=True, text=True)
-    assert out.returncode == 0 and "passes validation" in out.stdout, out.stdout + out.stderr
+def test_openjd_check_validates_the_bundle(capsys):
+    """`openjd check`, in this process (openjd.cli.main is the `openjd` command's entry point; a failure exits 1)."""
+    cli = pytest.importorskip("openjd.cli", reason="openjd-cli not installed")
+    cli.main(["check", str(TEMPLATE)])
+    out = capsys.readouterr()
+    assert "passes validation" in out.out, out.out + out.err
 
 
 def _openjd_tasks(values: dict) -> list[int]:
@@ -210,3 +212,42 @@ def test_openjd_lists_one_task_per_input(tmp_path):
 def test_bundle_runs_the_cli_per_index():
     text = TEMPLATE.read_text()
     assert '--index "{{Task.Param.Index}}"' in text and "-m sdvae_addon fit-scan" in text
+
+
+_FAKE_MAIN = """
+import json, os, sys
+sys.path.insert(0, os.getcwd())  # as `python -m` does: the template runs it in SdvaeRoot
+from sdvae_addon.fit import batch
+from sdvae_addon.cli import main
+
+def fake(scan, landmarks, out_dir, options):
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "report.json").write_text(json.dumps({"input": scan.name, "options": options}))
+    return {"report": out_dir / "report.json"}
+
+batch.fit_scan_file = fake
+assert sys.argv[1:3] == ["-m", "sdvae_addon"], sys.argv
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def test_openjd_run_one_task_per_scan(tmp_path):
+    """`openjd run` of the bundle locally, a fake fit behind the real CLI (the `Python` parameter runs a wrapper):
+    three tasks, each input's outputs once, the options passed through."""
+    pytest.importorskip("openjd.cli", reason="openjd-cli not installed")
+    d, out = _folder(tmp_path), tmp_path / "fits"
+    (tmp_path / "fake_main.py").write_text(_FAKE_MAIN)
+    py = tmp_path / "fakepy"
+    py.write_text(f'#!/bin/sh\nexec "{sys.executable}" "{tmp_path / "fake_main.py"}" "$@"\n')
+    py.chmod(0o755)
+    params = {"ScanFolder": d, "OutputDir": out, "Indices": "0-2", "Units": "mm", "Iterations": 5,
+              "SdvaeRoot": ROOT, "Python": py}  # fmt: skip
+    cmd = [sys.executable, "-m", "openjd", "run", str(TEMPLATE)]
+    cmd += [a for k, v in params.items() for a in ("-p", f"{k}={v}")]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
+    for stem, name in (("a", "a.obj"), ("b", "b.ply"), ("c", "c.stl")):
+        rep = json.loads((out / stem / "report.json").read_text())
+        assert rep == {"input": name, "options": {"units": "mm", "iterations": 5, "checkpoint": "default"}}
+        assert (out / stem / batch.DONE).is_file()
+    assert sorted(p.name for p in (out / "summaries").iterdir()) == ["fit_0000.json", "fit_0001.json", "fit_0002.json"]
