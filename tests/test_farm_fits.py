@@ -63,6 +63,10 @@ def test_list_scans_errors(tmp_path):
     d = _folder(tmp_path, names=("a.obj", "a.ply"))
     with pytest.raises(InputFileError, match="share the name 'a'"):
         batch.list_scans(d)
+    (d / "a.ply").unlink()
+    (d / "summaries.obj").write_text("x")
+    with pytest.raises(InputFileError, match="where the summaries go"):
+        batch.list_scans(d)
 
 
 def test_select(tmp_path):

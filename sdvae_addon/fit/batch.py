@@ -1,11 +1,11 @@
 """Batch fitting of a folder of scans (`fit-scan --folder DIR`): one input per index, so a farm runs one task each.
 
 Inputs are the folder's scan files (OBJ, PLY, STL, GLB/glTF, OFF; not its subfolders) sorted by name; input I is
-written to OUT/<stem>/ with `fit_done.json` last: the input's SHA-256, the options that shape the fit and the
-SHA-256 of every output. A rerun skips an input whose record matches and whose outputs still hash the same, and
-redoes the rest, so a killed or requeued task resumes. A landmarks file beside a scan (`<stem>.landmarks.json`,
-`.txt` or `.npy`) is used for it; without one the landmarks are found automatically. One failed input does not stop
-the others: it is listed in the summary (OUT/summaries/fit_<which>.json) and the exit is 1.
+written to OUT/<stem>/ with `fit_done.json` last: the input's SHA-256, the options that shape the fit, SDVAE's
+version and the SHA-256 of every output. A rerun skips an input whose record matches and whose outputs still hash
+the same, and redoes the rest, so a killed or requeued task resumes. A landmarks file beside a scan
+(`<stem>.landmarks.json`, `.txt` or `.npy`) is used for it; without one the landmarks are found automatically. One
+failed input does not stop the others: it is listed in the summary (OUT/summaries/fit_<which>.json) and the exit is 1.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
+from .. import version
 from ..errors import InputFileError, SdvaeError
 from ..farm.manifest import sha256_file
 from ..paths import atomic_write_text
@@ -42,6 +43,8 @@ def list_scans(folder: str | os.PathLike) -> list[Path]:
         raise InputFileError(f"{d} holds no scans: put {'/'.join(FORMATS)} files in it (subfolders are not read)")
     seen: dict[str, Path] = {}
     for p in scans:
+        if p.stem == SUMMARIES:
+            raise InputFileError(f"{p.name} in {d} would write OUT/{SUMMARIES}/, where the summaries go: rename it")
         if p.stem in seen:
             raise InputFileError(
                 f"{seen[p.stem].name} and {p.name} in {d} share the name {p.stem!r} and would write one output "
@@ -79,6 +82,7 @@ def _record(scan: Path, landmarks: Path | None, options: dict) -> dict:
         "input_sha256": sha256_file(scan),
         "landmarks_sha256": sha256_file(landmarks) if landmarks else None,
         "options": options,
+        "sdvae_version": version(),  # a new release refits (its models may differ)
     }
 
 

@@ -127,7 +127,8 @@ def add_parsers(sub, whole) -> None:
         description="Fit similarity, identity and expression of the face model, then the detail model's identity "
         "code, expression and age, to a scan (OBJ, PLY, STL, GLB/glTF; mesh or point cloud), from 68 Multi-PIE "
         "landmarks. Writes OUT/detailed.obj (scan space and unit), extracted_map.exr and fitted_map.exr (mm), "
-        "mask.png, params.json and report.json.",
+        "mask.png, params.json and report.json. --folder DIR: every scan of a folder, OUT/<stem>/ each (one "
+        "--index per farm task).",
     )
     p.add_argument("scan", nargs="?", help="the scan file (or --folder DIR)")
     p.add_argument("--out", metavar="DIR", help="output folder (with --folder: OUT/<stem>/ per scan)")
