@@ -320,3 +320,41 @@ def test_lee_perry_smith_end_to_end(ict_model, detail_model):
     assert d["after_details"]["median"] < d["before_details"]["median"]
     for q in ("median", "p90"):  # the scan's own detail, extracted, brings the surface closer still
         assert d["with_extracted_map"][q] < 0.97 * d["before_details"][q]
+
+
+@pytest.mark.skipif(not LPS.exists(), reason="../shared/assets/scans/LeePerrySmith not available")
+def test_lee_perry_smith_with_automatic_landmarks(ict_model, detail_model):
+    """The real scan end to end with landmarks detected on it (MediaPipe on bpy renders), not the ICP fixture."""
+    import time
+
+    from conftest import need_mediapipe
+
+    from sdvae_addon.fit.landmarks import detect_scan_landmarks
+    from sdvae_addon.fit.scan import fit_scan, load_scan
+
+    need_mediapipe()
+    t0 = time.perf_counter()
+    scan = load_scan(LPS)
+    found = detect_scan_landmarks(scan)
+    assert found.found.sum() >= 62  # 67 of 68 measured (the jaw line loses one)
+    pts = np.where(found.found[:, None], found.points, np.nan)
+    fit = fit_scan(scan, landmarks=pts, units="face", face_model=ict_model, detail_model=detail_model,
+                   config=quick_config())  # fmt: skip
+    seconds = time.perf_counter() - t0
+    r, d = fit.report, fit.report["scan_to_surface_mm"]
+    print(f"LeePerrySmith, automatic landmarks: {found.found.sum()} found, {r['landmarks_used']} used, "
+          f"{fit.mm_per_unit:.1f} mm per unit, coverage {r['coverage']:.3f}, "
+          f"before {d['before_details']}, after {d['after_details']}, extracted {d['with_extracted_map']}, "
+          f"{seconds:.1f} s")  # fmt: skip
+    assert r["landmarks_used"] >= 60 and r["coverage"] > 0.9
+    assert 40 < fit.mm_per_unit < 65  # the same scale as from the ICP fixture (53 mm); 55 from the detection alone
+    from sdvae_addon.fit.landmark_io import read_landmarks
+
+    off_mm = np.linalg.norm(pts - read_landmarks(LPS_LANDMARKS), axis=1)[found.found] * fit.mm_per_unit
+    assert np.median(off_mm) < 6.0  # from the ICP-derived fixture (itself a fit): 3.5 mm measured
+    assert d["points"] > 2000 and d["before_details"]["median"] < 1.0  # 0.577 mm measured
+    # The scan's own detail, extracted, brings the surface closer (median 0.577 -> 0.290 mm, p90 1.747 -> 1.443 mm
+    # measured). The shipped checkpoint's fitted details do not (median 0.583, p90 1.745 mm): they stay within 2 %.
+    for q in ("median", "p90"):
+        assert d["with_extracted_map"][q] < 0.9 * d["before_details"][q]
+        assert abs(d["after_details"][q] - d["before_details"][q]) < 0.02 * d["before_details"][q]
