@@ -63,7 +63,9 @@ def fit_meshes(levels: int) -> dict:
 
     smile_spec = dict(FACESCAPE_EXPRESSIONS)["smile"]
     smile = np.maximum(fit.expression, expression_code(smile_spec, model.expression_names)).astype(np.float32)
-    smile_code = np.maximum(fit.detail_expression, expression_code(smile_spec, model.expression_names)[: len(fit.detail_expression)])
+    smile_code = np.maximum(
+        fit.detail_expression, expression_code(smile_spec, model.expression_names)[: len(fit.detail_expression)]
+    )
     src_e, src_a = fit.detail_expression[None].astype(np.float32), np.float32(fit.age_years)
     older = detail.edit(fit.fitted_map_mm, fit.z_id, src_e, src_a, src_e, min(fit.age_years + OLDER_YEARS, 80.0))
     smiling = detail.edit(fit.fitted_map_mm, fit.z_id, src_e, src_a, smile_code[None].astype(np.float32), src_a)

@@ -1,5 +1,6 @@
 """What `fit-scan` writes: the detailed mesh (OBJ with UVs, in the scan's space and unit), the extracted, fitted
-and completed maps (EXR, mm), the validity mask (PNG), parameters and report (JSON). Every file is written atomically."""
+and completed maps (EXR, mm), the validity mask (PNG), parameters and report (JSON). Every file is written
+atomically."""
 
 from __future__ import annotations
 
