@@ -94,10 +94,16 @@ def fit_meshes(levels: int) -> dict:
     return out
 
 
+def to_blender(x_cm) -> np.ndarray:
+    """The face model's frame (cm, Y up, +Z forward) -> Blender's (m, Z up, -Y forward)."""
+    x = np.asarray(x_cm, np.float32) * 0.01
+    return np.stack([x[..., 0], -x[..., 2], x[..., 1]], axis=-1)
+
+
 def add_mesh(bpy, name, vertices_cm, corner_verts, poly_offsets):
     me = bpy.data.meshes.new(name)
     me.vertices.add(len(vertices_cm))
-    me.vertices.foreach_set("co", (np.asarray(vertices_cm, np.float32) * 0.01).ravel())  # cm -> m
+    me.vertices.foreach_set("co", to_blender(vertices_cm).ravel())
     me.loops.add(len(corner_verts))
     me.loops.foreach_set("vertex_index", np.asarray(corner_verts, np.int32))
     n = len(poly_offsets) - 1
@@ -121,11 +127,11 @@ def render_strip(meshes: dict, out: Path, px: int, samples: int) -> None:
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
-    centre = Vector((meshes["centre"] * 0.01).tolist())
+    centre = Vector(to_blender(meshes["centre"]).tolist())
     mat = bpy.data.materials.new("skin")
     mat.use_nodes = True
     bsdf = mat.node_tree.nodes["Principled BSDF"]
-    bsdf.inputs["Base Color"].default_value = (0.62, 0.55, 0.5, 1.0)
+    bsdf.inputs["Base Color"].default_value = (0.45, 0.38, 0.34, 1.0)
     bsdf.inputs["Roughness"].default_value = 0.45
 
     def look_at(ob, target):
@@ -134,15 +140,15 @@ def render_strip(meshes: dict, out: Path, px: int, samples: int) -> None:
     cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
     cam.data.lens = 85
     yaw = math.radians(25.0)
-    dist = 0.75
-    cam.location = centre + Vector((dist * math.sin(yaw), 0.02, dist * math.cos(yaw)))
+    dist = 0.62
+    cam.location = centre + Vector((dist * math.sin(yaw), -dist * math.cos(yaw), 0.02))
     look_at(cam, centre)
     scene.collection.objects.link(cam)
     scene.camera = cam
     for name, off, energy, size in (
-        ("Key", (-0.35, 0.3, 0.35), 25.0, 0.2),  # raking from the upper left: shows relief
-        ("Fill", (0.5, 0.0, 0.5), 6.0, 0.6),
-        ("Rim", (0.3, 0.4, -0.4), 10.0, 0.3),
+        ("Key", (-0.35, -0.3, 0.3), 9.0, 0.2),  # raking from the upper left: shows relief
+        ("Fill", (0.5, -0.5, 0.0), 2.5, 0.6),
+        ("Rim", (0.3, 0.4, 0.4), 5.0, 0.3),
     ):
         light = bpy.data.lights.new(name, "AREA")
         light.energy, light.size = energy, size
