@@ -140,8 +140,8 @@ def render_strip(meshes: dict, out: Path, px: int, samples: int) -> None:
     cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
     cam.data.lens = 85
     yaw = math.radians(25.0)
-    dist = 0.62
-    cam.location = centre + Vector((dist * math.sin(yaw), -dist * math.cos(yaw), 0.02))
+    dist = 0.68
+    cam.location = centre + Vector((dist * math.sin(yaw), -dist * math.cos(yaw), 0.03))
     look_at(cam, centre)
     scene.collection.objects.link(cam)
     scene.camera = cam
