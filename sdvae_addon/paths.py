@@ -39,6 +39,17 @@ def scratch_blender_user(prefix: str) -> None:
         os.environ["BLENDER_USER_RESOURCES"] = str(scratch_dir(prefix))
 
 
+def sha256_file(path: str | os.PathLike, block: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes, read in blocks (checkpoints, downloads, farm manifests)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     """Yield a temporary path in the destination folder; on success it replaces `path` atomically.

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import hashlib
 import json
 import logging
 import os
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CheckpointError, MissingDependencyError, ShapeError
+from .paths import sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -119,11 +119,7 @@ def onnx_path(checkpoint_path: Path, part: str) -> Path:
 def checkpoint_sha256(path: Path) -> str:
     """The fingerprint an exported ONNX file records of the checkpoint it came from (file mtimes do not survive
     zips and copies; this does)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return sha256_file(path)
 
 
 def export_metadata(path: Path) -> dict[str, str]:

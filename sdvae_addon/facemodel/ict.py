@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import AssetError, InputFileError
-from ..paths import atomic_path, atomic_write_text, user_cache_dir
+from ..paths import atomic_path, atomic_write_text, sha256_file, user_cache_dir
 from .base import FaceTopology
 from .ict_checksums import ICT_FACEKIT_SHA256
 from .linear import LinearFaceModel
@@ -174,14 +174,10 @@ def extract_archive(archive: Path, dest: Path, members_under: str | None = None)
 
 
 def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
     try:
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
+        return sha256_file(path)
     except OSError as e:
         raise AssetError(f"{path}: cannot read ({e.strerror})") from None
-    return h.hexdigest()
 
 
 def _model_files(folder: Path) -> tuple[list[str], list[str]]:

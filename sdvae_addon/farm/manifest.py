@@ -18,19 +18,11 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from ..errors import ExportError
-from ..paths import atomic_write_text
+from ..paths import atomic_write_text, sha256_file
 
 RECORDS = "manifest"
 MERGED = "manifest.json"
 FORMAT = "sdvae-export-manifest-1"
-
-
-def sha256_file(path: str | os.PathLike, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def inputs_hash(**inputs) -> str:

@@ -58,12 +58,9 @@ def srgb_to_linear(c: np.ndarray) -> np.ndarray:
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(V, 3) area-weighted unit vertex normals of (V, 3) vertices and (F, 3) counter-clockwise triangles."""
-    v = np.asarray(vertices, dtype=np.float64)
-    fn = np.cross(v[triangles[:, 1]] - v[triangles[:, 0]], v[triangles[:, 2]] - v[triangles[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, triangles[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    from .mesh import vertex_normals as area_weighted
+
+    return area_weighted(np.asarray(vertices, dtype=np.float64), triangles)
 
 
 def visible_vertices(verts_cam: np.ndarray, normals_cam: np.ndarray, camera: Camera, candidates: np.ndarray,

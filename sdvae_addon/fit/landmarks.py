@@ -161,17 +161,14 @@ def model_render_triangles(model) -> np.ndarray:
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising sum |s R src + t - dst|² (Umeyama 1991), proper rotation. src, dst: (K, 3)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    u, sig, vt = np.linalg.svd(b.T @ a / len(src))
-    d = np.ones(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        d[2] = -1.0
-    r = u @ np.diag(d) @ vt
-    var = (a**2).sum() / len(src)
-    s = float((sig * d).sum() / var) if var > 0 else 0.0
-    return s, r, mu_d - s * r @ mu_s
+    """Similarity (s, R, t) minimising sum |s R src + t - dst|² (`align.umeyama`) as a tuple; s = 0 for
+    coincident source points. src, dst: (K, 3)."""
+    from .align import umeyama as fit
+
+    if not (np.square(src - src.mean(0)).sum() > 0):
+        return 0.0, np.eye(3), dst.mean(0)
+    sim = fit(src, dst)
+    return sim.scale, sim.rotation, sim.translation
 
 
 def blender_renderer() -> Renderer:

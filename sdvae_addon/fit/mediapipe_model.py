@@ -7,7 +7,6 @@ points) from the one `face_landmarker.task` bundle; MediaPipe is imported only w
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import os
 import shutil
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import AssetError, MissingDependencyError
-from ..paths import user_cache_dir
+from ..paths import sha256_file, user_cache_dir
 
 log = logging.getLogger(__name__)
 
@@ -41,12 +40,7 @@ def installed_model() -> Path:
     return user_cache_dir() / "mediapipe" / MODEL_NAME
 
 
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+sha256_of = sha256_file
 
 
 def locate_face_landmarker(path: str | os.PathLike | None = None) -> Path:
