@@ -220,7 +220,19 @@ def test_photo_end_to_end(obama, ict_model):
     # the face looks at the camera: the model's forward axis (+z) turned by R points along +z within 20°
     assert np.array(p["pose"]["rotation"])[2, 2] > np.cos(np.radians(20))
     overlay = np.asarray(Image.open(paths["overlay"]))
-    assert overlay.shape == fit.rgb.shape and (overlay != fit.rgb).any(axis=2).mean() > 0.03
+    h, w = fit.rgb.shape[:2]
+    assert overlay.shape == (h, 2 * w, 3) and (overlay[:, :w] != fit.rgb).any(axis=2).mean() > 0.03
+    # the detail step ran: a map in mm, the subdivided displaced mesh, the residual panel painted on the face
+    from sdvae_addon.detail.mapio import read_map
+
+    m = read_map(paths["detail_map"])
+    assert m.shape == (256, 256) and 0.001 < np.sqrt((m**2).mean()) < 0.5
+    np.testing.assert_allclose(m, fit.detail.map_mm, atol=1e-6)
+    from sdvae_addon.fit.scan import _subdivision
+
+    assert paths["detailed_mesh"].read_text().count("\nv ") == _subdivision(ict_model, 1).num_vertices
+    assert r["detail"]["pairs"] > 20000 and r["detail"]["evaluations"] >= 3
+    assert (overlay[:, w:, 0] > overlay[:, w:, 2] + 60).mean() > 0.01
     text = paths["mesh"].read_text()
     assert text.count("\nv ") == ict_model.num_vertices
 

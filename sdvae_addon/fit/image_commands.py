@@ -37,16 +37,16 @@ def add_parsers(sub, whole) -> None:
     """Register fit-image on the CLI's subparsers (`whole` is cli._whole)."""
     p = sub.add_parser(
         "fit-image",
-        help="fit the face model to a photo: pose, identity, expression, SH light (paper §4.2, large scale)",
+        help="fit the face model to a photo: pose, identity, expression, SH light and its details from shading (paper §4.2)",
         description="Find the largest face with MediaPipe, fit a perspective camera's pose and the face model's "
         "100 identity and 53 expression coefficients to its 68 landmarks (expression started from MediaPipe's "
         "blendshape scores), then 2nd-order SH light with a smooth albedo. Writes OUT/params.json, report.json, "
-        "fitted.obj (camera space, cm) and overlay.png. The detail step is not in yet.",
+        "fitted.obj (camera space, cm), then the detail model's identity code (and age, unless --age) from shading (paper eq. 15): detailed.obj, detail_map.exr (mm) and overlay.png (the fit over the photo, the shading residual).",
     )
     p.add_argument("image", help="the photo (JPEG, PNG, TIFF, WebP; grey, 16-bit, CMYK, RGBA and EXIF rotation ok)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--focal-mm", type=float, metavar="F", help="focal length, 36 mm-sensor equivalent (default 50)")
-    p.add_argument("--age", type=_age, metavar="YEARS", help="age recorded for the detail step (default 40)")
+    p.add_argument("--age", type=_age, metavar="YEARS", help="age of the detail map (default: fitted, from 40)")
     p.add_argument("--iterations", type=whole(1), default=60, metavar="N", help="LBFGS iterations per round")
     p.add_argument("--mediapipe-model", metavar="FILE", help="face_landmarker.task (default: the installed one)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -43,8 +43,17 @@ class Lighting:
     rmse_constant_albedo: float  # the same with albedo 1 (before the albedo rounds)
 
 
-def sh_basis(normals: np.ndarray) -> np.ndarray:
-    """(N, 3) unit normals -> (N, 9) DECA's SH basis times its constants."""
+def sh_basis(normals):
+    """(N, 3) unit normals -> (N, 9) DECA's SH basis times its constants (numpy, or a differentiable torch tensor
+    in the normals' dtype)."""
+    from ..facemodel.base import is_torch
+
+    if is_torch(normals):
+        import torch
+
+        x, y, z = normals[:, 0], normals[:, 1], normals[:, 2]
+        b = torch.stack([torch.ones_like(x), x, y, z, x * y, x * z, y * z, x**2 - y**2, 3 * z**2 - 1], dim=1)
+        return b * torch.as_tensor(SH_CONSTANTS, dtype=normals.dtype)
     n = np.asarray(normals, dtype=np.float64)
     x, y, z = n[:, 0], n[:, 1], n[:, 2]
     b = np.stack([np.ones_like(x), x, y, z, x * y, x * z, y * z, x**2 - y**2, 3 * z**2 - 1], axis=1)

@@ -1,6 +1,8 @@
-"""`fit-image`: a photo to a posed, lit face model (landmarks, pose, identity, expression, SH light), and what it
-writes: params.json, report.json, fitted.obj (camera space, cm) and overlay.png. Every file is written atomically.
-The detail step (paper eq. 15) is not in yet: the detail map of a photo fit is zero."""
+"""`fit-image`: a photo to a posed, lit, detailed face model (landmarks, pose, identity, expression, SH light,
+then the detail model's identity code and age from shading, paper eq. 15: `shading.py`), and what it writes:
+params.json, report.json, fitted.obj (camera space, cm, no details), detailed.obj (subdivided and displaced),
+detail_map.exr (mm) and overlay.png (the face over the photo beside the shading residual). Every file is written
+atomically."""
 
 from __future__ import annotations
 
@@ -17,8 +19,10 @@ from ..paths import atomic_path, atomic_write_text
 from .image import PhotoFace, PhotoLandmarker, expression_from_blendshapes, load_rgb
 from .image_fit import Camera, LandmarkFit, fit_landmarks_2d, posed_vertices, project
 from .image_light import Lighting, fit_lighting, shade, vertex_normals
+from .shading import ShadingConfig, ShadingFit, ShadingProblem
 
-FILES = {"params": "params.json", "report": "report.json", "mesh": "fitted.obj", "overlay": "overlay.png"}
+FILES = {"params": "params.json", "report": "report.json", "mesh": "fitted.obj", "overlay": "overlay.png",
+         "detailed_mesh": "detailed.obj", "detail_map": "detail_map.exr"}  # fmt: skip
 DEFAULT_AGE = 40.0
 
 
@@ -29,6 +33,8 @@ class PhotoFitConfig:
     iterations: int = 60  # LBFGS iterations per shape round
     min_face_px: float = 100.0
     mediapipe_model: str | None = None
+    detail: bool = True  # False: stop after the light (the detail map is zero)
+    shading: ShadingConfig = ShadingConfig()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,9 +45,15 @@ class PhotoFit:
     lighting: Lighting
     vertices_cam: np.ndarray  # (V, 3) float64 camera space, cm
     expression_init: np.ndarray  # (E,) MediaPipe's scores mapped to ICT
-    age_years: float
+    age_years: float  # the given age, or the detail fit's when it fitted one
     report: dict
     warnings: tuple[str, ...]
+    detail: ShadingFit | None = None  # the eq. 15 fit (None: not run)
+    problem: ShadingProblem | None = None
+
+    @property
+    def detail_map_mm(self) -> np.ndarray | None:
+        return None if self.detail is None else self.detail.map_mm
 
 
 def face_vertices(model) -> np.ndarray:
@@ -50,8 +62,9 @@ def face_vertices(model) -> np.ndarray:
     return np.arange(a, b + 1)
 
 
-def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None) -> PhotoFit:
-    """Fit the face model to a photo: `source` is a path or an (H, W, 3) uint8 RGB array."""
+def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, detail_model=None) -> PhotoFit:
+    """Fit the face model to a photo: `source` is a path or an (H, W, 3) uint8 RGB array; `detail_model` an
+    api.DetailModel (None: the shipped one, loaded here)."""
     from ..facemodel.ict import load_ict
 
     times: dict[str, float] = {}
@@ -81,6 +94,22 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None) -> 
     lighting = fit_lighting(verts, model.topology.triangles(), rgb, camera, face_vertices(model))
     times["lighting"] = time.perf_counter() - t0
     age = DEFAULT_AGE if config.age_years is None else float(config.age_years)
+    detail = problem = None
+    if config.detail:
+        from .shading import build_problem, fit_shading_sdvae
+
+        t0 = time.perf_counter()
+        if detail_model is None:
+            from ..api import DetailModel
+
+            detail_model = DetailModel.load("default")
+        times["load_detail_model"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        shading_cfg = dataclasses.replace(config.shading, fit_age=config.shading.fit_age and config.age_years is None)
+        problem = build_problem(model, verts, lighting, rgb, camera, shading_cfg)
+        detail = fit_shading_sdvae(problem, detail_model, fit.expression, age, shading_cfg)
+        times["detail"] = time.perf_counter() - t0
+        age = detail.age_years
     report = {
         "image": what,
         "size_px": [int(rgb.shape[1]), int(rgb.shape[0])],
@@ -97,9 +126,14 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None) -> 
         "time_s": times,
         "total_s": float(sum(times.values())),
         "cpu_s": time.process_time() - cpu0,  # wall time on a shared machine can be many times the CPU time
-        "stages_missing": ["detail (paper eq. 15): the detail map is zero"],
     }
-    return PhotoFit(rgb, face, fit, lighting, verts, e0, age, report, face.warnings)
+    if detail is None:
+        report["stages_missing"] = ["detail (paper eq. 15): switched off, the detail map is zero"]
+    else:
+        report["detail"] = dict(detail.stats, age_years=detail.age_years, age_fitted=shading_cfg.fit_age,
+                                levels=shading_cfg.levels, vertices=int(len(problem.base_cm)),
+                                map_rms_mm=float(np.sqrt(np.mean(detail.map_mm**2))))  # fmt: skip
+    return PhotoFit(rgb, face, fit, lighting, verts, e0, age, report, face.warnings, detail, problem)
 
 
 def params_dict(fit: PhotoFit, expression_names) -> dict:
@@ -123,6 +157,7 @@ def params_dict(fit: PhotoFit, expression_names) -> dict:
             "space",
         },  # fmt: skip
         "age_years": fit.age_years,
+        "z_id": None if fit.detail is None else fit.detail.code.tolist(),
         "landmarks_px": fit.face.landmarks_px.tolist(),
         "convention": "x_cam = rotation @ x_model_cm + translation_cm; camera looks along -z, y up; "
         "u = cx + f x / -z, v = cy - f y / -z (pixels, y down)",
@@ -153,6 +188,13 @@ def render_overlay(fit: PhotoFit, triangles: np.ndarray, alpha: float = 0.6) -> 
         pts = [tuple(p) for p in px[keep[i]]]
         draw.polygon(pts, fill=tuple(int(c) for c in colour[i]))
         mdraw.polygon(pts, fill=255)
+    if fit.detail is not None:  # the detailed face's visible vertices over the coarse one (about a pixel apart)
+        layer = np.asarray(layer).copy()
+        vis = fit.problem.usable
+        lum = np.asarray(_detailed_shading(fit), np.float64)[vis].mean(1)
+        grey = (np.clip(lum / max(np.quantile(lum, 0.98), 1e-6), 0, 1) ** (1 / 2.2) * 230).astype(np.uint8)
+        _splat(layer, project(fit.problem.base_cm[vis], cam), np.repeat(grey[:, None], 3, 1))
+        layer = Image.fromarray(layer)
     photo = Image.fromarray(fit.rgb)
     out = Image.composite(Image.blend(photo, layer, alpha), photo, mask)
     d = ImageDraw.Draw(out)
@@ -163,8 +205,45 @@ def render_overlay(fit: PhotoFit, triangles: np.ndarray, alpha: float = 0.6) -> 
     return np.asarray(out)
 
 
+def _detailed_shading(fit: PhotoFit):
+    import torch
+
+    from .shading import _Energy
+
+    with torch.no_grad():
+        return _Energy(fit.problem).rendered(torch.as_tensor(fit.detail.map_mm)).numpy()
+
+
+def _splat(image: np.ndarray, px: np.ndarray, colours: np.ndarray) -> None:
+    """Paint (N, 3) uint8 colours at (N, 2) pixel positions into an (H, W, 3) image, 2 × 2 pixels each."""
+    h, w = image.shape[:2]
+    for dx in (0, 1):
+        for dy in (0, 1):
+            x = np.clip(np.floor(px[:, 0] - 0.5).astype(np.int64) + dx, 0, w - 1)
+            y = np.clip(np.floor(px[:, 1] - 0.5).astype(np.int64) + dy, 0, h - 1)
+            image[y, x] = colours
+
+
+def residual_picture(fit: PhotoFit) -> np.ndarray:
+    """(H, W, 3) uint8: the photo in dim grey with each used vertex's eq. 15 residual painted on it (mean |pair
+    residual| of the fitted map, black 0 to yellow 3 σ, σ the zero map's RMS pair residual)."""
+    from .shading import vertex_residuals
+
+    grey = fit.rgb.astype(np.float64).mean(2, keepdims=True).repeat(3, 2) * 0.35
+    out = grey.astype(np.uint8)
+    if fit.detail is None:
+        return out
+    r = vertex_residuals(fit.problem, fit.detail.map_mm)
+    ok = np.isfinite(r)
+    t = np.clip(r[ok] / (3 * fit.detail.stats["sigma"]), 0, 1)
+    colours = (np.stack([np.clip(2 * t, 0, 1), np.clip(2 * t - 0.6, 0, 1), 0.15 + 0 * t], 1) * 255).astype(np.uint8)
+    _splat(out, project(fit.problem.base_cm[ok], fit.landmark_fit.camera), colours)
+    return out
+
+
 def write_photo_fit(fit: PhotoFit, out_dir, model=None) -> dict[str, Path]:
-    """Write params.json, report.json, fitted.obj and overlay.png into `out_dir`; returns their paths."""
+    """Write params.json, report.json, fitted.obj and overlay.png (the fit over the photo | the shading residual),
+    and with a detail fit detailed.obj (camera space, cm) and detail_map.exr (mm); returns the paths written."""
     from PIL import Image
 
     from ..facemodel.ict import load_ict
@@ -174,10 +253,22 @@ def write_photo_fit(fit: PhotoFit, out_dir, model=None) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {k: out / v for k, v in FILES.items()}
+    if fit.detail is None:
+        del paths["detailed_mesh"], paths["detail_map"]
     t0 = time.perf_counter()
     atomic_write_text(paths["params"], json.dumps(params_dict(fit, model.expression_names), indent=1))
     write_obj(paths["mesh"], fit.vertices_cam, model.topology)
-    overlay = render_overlay(fit, model.topology.triangles())
+    if fit.detail is not None:
+        from ..detail.compose import compose_detail
+        from ..detail.mapio import write_exr
+        from .scan import _subdivision
+
+        write_exr(paths["detail_map"], fit.detail.map_mm)
+        sub = _subdivision(model, fit.report["detail"]["levels"])
+        detailed = compose_detail(fit.vertices_cam, model.topology, fit.detail.map_mm, model.skin_mask(),
+                                  subdivision=sub)  # fmt: skip
+        write_obj(paths["detailed_mesh"], np.asarray(detailed.vertices_cm, np.float64), detailed.topology)
+    overlay = np.concatenate([render_overlay(fit, model.topology.triangles()), residual_picture(fit)], axis=1)
     buf = io.BytesIO()
     Image.fromarray(overlay).save(buf, format="PNG")
     with atomic_path(paths["overlay"]) as tmp:
