@@ -100,6 +100,8 @@ def _fit_one(args) -> int:
 
 
 def cmd_eval_fit(args) -> int:
+    if args.what == "image":
+        return _eval_image(args)
     from .evaluate import EvalConfig, evaluate_scan_fits, write_report
 
     cfg = EvalConfig(cases=args.cases, seed=args.seed, levels=args.levels)
@@ -108,6 +110,23 @@ def cmd_eval_fit(args) -> int:
     paths = write_report(report, out)
     print(json.dumps(report["summary"], indent=1))
     print(f"wrote {', '.join(str(p) for p in paths)}", file=sys.stderr)
+    return 0
+
+
+def _eval_image(args) -> int:
+    from ..paths import atomic_write_text
+    from .evaluate_image import ImageEvalConfig, evaluate_photo_fits
+
+    cfg = ImageEvalConfig(cases=args.cases, seed=args.seed, corpus=args.corpus, photos=args.photos)
+    report = evaluate_photo_fits(cfg, checkpoint=args.checkpoint, mediapipe_model=args.mediapipe_model,
+                                 progress=_printer())  # fmt: skip
+    out = Path(args.out)
+    if out.suffix != ".json":
+        out.mkdir(parents=True, exist_ok=True)
+        out = out / "eval-fit-image.json"
+    atomic_write_text(out, json.dumps(report, indent=1) + "\n")
+    print(json.dumps(report["summary"], indent=1))
+    print(f"wrote {out}", file=sys.stderr)
     return 0
 
 
@@ -154,16 +173,25 @@ def add_parsers(sub, whole) -> None:
 
     p = sub.add_parser(
         "eval-fit",
-        help="evaluate scan fitting on synthetic scans with ground truth",
+        help="evaluate scan or photo fitting on synthetic data with ground truth",
         description="Synthetic scans (random identity and expression, a generator detail map of held-out "
         "identities, random pose and unit, noise, holes, decimation) fitted end to end; detail-map RMSE in the "
         "visible and missing regions for the zero map, the extracted map, a PCA-128 prior fit and SDVAE, and the "
-        "edit test. Writes REPORT (.json) and a picture beside it (.png).",
+        "edit test. Writes REPORT (.json) and a picture beside it (.png). image: synthetic photos rendered by Blender "
+        "Cycles (bpy, a child process) of ICT faces with corpus TEST-identity detail maps, fitted end to end; "
+        "detail-map RMSE over the visible texels for the zero map, a PCA-128 prior fit and SDVAE, landmark and "
+        "vertex errors, and fit-image on every photo of --photos. Writes REPORT (.json, or REPORT/eval-fit-image.json "
+        "for a folder).",
     )
-    p.add_argument("what", choices=["scan"])
+    p.add_argument("what", choices=["scan", "image"])
     p.add_argument("--out", required=True, metavar="REPORT", help="report file (.json); the picture goes beside it")
-    p.add_argument("--cases", type=whole(1), default=4, help="number of synthetic scans (default 4)")
+    p.add_argument("--cases", type=whole(1), default=4, help="number of synthetic scans or photos (default 4)")
     p.add_argument("--seed", type=whole(0), default=0, help="seed of the cases (default 0)")
     p.add_argument("--levels", type=whole(1), default=2, help="subdivision of the synthetic scans (default 2)")
     p.add_argument("--checkpoint", default="default", help="detail model")
+    p.add_argument("--corpus", default="data/corpus", metavar="DIR",
+                   help="image: the stored detail corpus (its TEST identities give the details; `make corpus`)")
+    p.add_argument("--photos", metavar="DIR", help="image: real photos to fit end to end (default ../shared/assets/"
+                   "photos)")
+    p.add_argument("--mediapipe-model", metavar="FILE", help="image: face_landmarker.task (default: installed)")
     p.set_defaults(func=cmd_eval_fit)

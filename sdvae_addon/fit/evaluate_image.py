@@ -1,0 +1,227 @@
+"""`eval-fit image`: photo fitting end to end on synthetic photos with ground truth (issue 19, item 8), and on
+the real photos of ../shared/assets/photos.
+
+A case: a random ICT identity, the expression code and age of a stored corpus map of a TEST identity (never used
+in training), that map as the detail, a skin-like albedo texture (smooth colour variation and a little texel
+noise), a random pose and a known camera, lit by a soft sun and a uniform world; rendered by Blender Cycles (Blender's
+own Subsurf level 2 + Displace, Diffuse BSDF, shadows and inter-reflections) in a child process
+(`scripts/render_photo.py`). The photo is then fitted as any photo is (MediaPipe landmarks included), and the detail
+map compared with the truth over the texels the fit sees (`shading.visible_texels`, inside the face mask): the zero
+map (large scale only), the eq. 15 energy over a PCA-128 basis of corpus TRAIN maps, and over SDVAE's z_id and age.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputFileError, MissingDependencyError
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "render_photo.py"
+PHOTOS = Path(__file__).resolve().parents[3] / "shared" / "assets" / "photos"
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageEvalConfig:
+    cases: int = 5
+    seed: int = 0
+    size_px: int = 512
+    samples: int = 24  # Cycles samples per pixel (no denoiser: it would smooth the wrinkles away)
+    render_levels: int = 2
+    pca_latent: int = 128
+    pca_identities: int = 16  # corpus TRAIN identities (x their 20 expressions) for the PCA basis
+    corpus: str = "data/corpus"
+    photos: str | None = None  # folder of real photos to fit end to end (None: ../shared/assets/photos)
+
+
+def _rmse(a, b, mask) -> float | None:
+    return float(np.sqrt(np.mean((a - b)[mask] ** 2))) if mask.any() else None
+
+
+def open_corpus(path):
+    from ..corpus.store import Corpus
+
+    p = Path(path)
+    if not (p / "manifest.json").is_file():
+        raise InputFileError(f"no detail corpus at {p.resolve()}: make it with `make corpus` (or give --corpus DIR)")
+    return Corpus(p)
+
+
+def albedo_texture(rng, size: int = 512) -> np.ndarray:
+    """(size, size, 3) float32 linear skin colour: a base tone, smooth ±8 % brightness and ±2 % hue variation,
+    2 % texel noise."""
+    from scipy.ndimage import gaussian_filter
+
+    base = np.array([0.58, 0.36, 0.28]) * rng.uniform(0.8, 1.15)
+    bright = gaussian_filter(rng.normal(size=(size, size, 1)), (size / 12, size / 12, 0))
+    hue = gaussian_filter(rng.normal(size=(size, size, 3)), (size / 12, size / 12, 0))
+    smooth = bright * 0.08 / max(bright.std(), 1e-9) + hue * 0.02 / max(hue.std(), 1e-9)
+    fine = rng.normal(size=(size, size, 1)) * 0.02
+    return np.clip(base * (1 + smooth + fine), 0.02, 0.95).astype(np.float32)
+
+
+def render(scene: dict, out_png: Path) -> np.ndarray:
+    """Render a scene dict (see scripts/render_photo.py) with Cycles in a child process; (H, W, 3) uint8."""
+    from .image import load_rgb
+
+    if not SCRIPT.is_file():
+        raise MissingDependencyError(f"{SCRIPT} not found: eval-fit image runs from a checkout of the repository")
+    npz = out_png.with_suffix(".npz")
+    np.savez(npz, **scene)
+    run = subprocess.run([sys.executable, str(SCRIPT), str(npz), str(out_png)], capture_output=True, text=True)
+    if run.returncode != 0 or not out_png.is_file():
+        raise MissingDependencyError(f"{SCRIPT.name} failed (exit {run.returncode}): {run.stderr[-1500:]}")
+    return load_rgb(out_png)
+
+
+def make_case(model, corpus, k: int, cfg: ImageEvalConfig) -> dict:
+    """The truth and the Cycles scene of case k."""
+    from scipy.spatial.transform import Rotation
+
+    from .image_fit import Camera
+
+    rng = np.random.default_rng([cfg.seed, k])
+    test_rows = corpus.indices("test")
+    row = int(test_rows[rng.integers(len(test_rows))])
+    code = np.clip(corpus.code[row], 0, 1).astype(np.float64)
+    identity = rng.normal(size=model.identity_basis_cm.shape[0]) * 0.8
+    euler = [rng.uniform(-20, 20), rng.uniform(-10, 10), rng.uniform(-5, 5)]
+    rot = Rotation.from_euler("yxz", euler, degrees=True).as_matrix()
+    t = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), -rng.uniform(45, 55)])
+    v = np.asarray(model.vertices(identity.astype(np.float32), code.astype(np.float32)), np.float64)
+    v_cam = v @ rot.T + t
+    cam = Camera.for_picture(cfg.size_px, cfg.size_px)
+    towards = np.array([rng.choice([-1, 1]) * rng.uniform(0.4, 0.9), rng.uniform(0.2, 0.7), 1.0])
+    topo = model.topology
+    scene = {
+        "vertices_cm": v_cam, "corner_verts": topo.corner_verts, "poly_offsets": topo.poly_offsets,
+        "uvs": topo.uvs, "corner_uvs": topo.corner_uvs, "skin_weights": model.skin_mask(),
+        "map_mm": corpus.map(row), "albedo": albedo_texture(rng), "levels": cfg.render_levels,
+        "focal_px": cam.focal_px, "width": cam.width, "height": cam.height,
+        "sun_direction": towards / np.linalg.norm(towards), "sun_strength": rng.uniform(2.5, 3.5),
+        "sun_angle_deg": 10.0, "world_rgb": np.full(3, rng.uniform(0.2, 0.35)), "samples": cfg.samples, "seed": k,
+    }  # fmt: skip
+    truth = {"row": row, "identity_index": int(corpus.identity[row]), "expression_index": int(corpus.expression[row]),
+             "age_years": float(corpus.age[row]), "map_mm": corpus.map(row), "identity": identity, "code": code,
+             "rotation": rot, "translation_cm": t, "vertices_cam": v_cam, "camera": cam,
+             "euler_deg": euler}  # fmt: skip
+    return {"scene": scene, "truth": truth}
+
+
+def train_pca(corpus, cfg: ImageEvalConfig, face_mask: np.ndarray):
+    from ..model.baselines import PCABaseline
+
+    ids = corpus.train_identities[: cfg.pca_identities]
+    maps = corpus.maps(corpus.indices("train", identity=ids))
+    return PCABaseline.fit(maps, cfg.pca_latent, mask=face_mask > 0), len(maps)
+
+
+def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="default", mediapipe_model=None,
+                        progress=None) -> dict:  # fmt: skip
+    from ..api import DetailModel
+    from ..corpus.anatomy import uv_anatomy
+    from ..facemodel.ict import load_ict
+    from .image_fit import project
+    from .photo import PhotoFitConfig, fit_photo
+    from .shading import fit_shading_pca, visible_texels
+
+    say = progress or (lambda text: None)
+    corpus = open_corpus(cfg.corpus)
+    model = load_ict()
+    dm = DetailModel.load(checkpoint)
+    face = uv_anatomy(model, dm.size).face_mask
+    t0 = time.perf_counter()
+    pca, n_train = train_pca(corpus, cfg, face)
+    say(f"PCA-{cfg.pca_latent} on {n_train} corpus TRAIN maps: {time.perf_counter() - t0:.0f} s")
+    a, b = model.parts["face"]
+    cases = []
+    with tempfile.TemporaryDirectory(prefix="sdvae-eval-image-") as tmp:
+        for k in range(cfg.cases):
+            case = make_case(model, corpus, k, cfg)
+            truth = case["truth"]
+            t0 = time.perf_counter()
+            rgb = render(case["scene"], Path(tmp) / f"case{k}.png")
+            t_render = time.perf_counter() - t0
+            fit = fit_photo(rgb, PhotoFitConfig(mediapipe_model=mediapipe_model), model=model, detail_model=dm)
+            pca_fit = fit_shading_pca(fit.problem, pca, n_train)
+            vis = visible_texels(fit.problem, dm.size) & (face > 0.5)
+            gt = truth["map_mm"]
+            zero = np.zeros_like(gt)
+            rows = {"zero": _rmse(zero, gt, vis), "pca128": _rmse(pca_fit.map_mm, gt, vis),
+                    "sdvae": _rmse(fit.detail.map_mm, gt, vis)}  # fmt: skip
+            lm_true = project(truth["vertices_cam"][model.landmark_vertices], truth["camera"])
+            dv = (fit.vertices_cam - truth["vertices_cam"])[a : b + 1] * 10.0
+            result = {
+                "case": k, "corpus_row": truth["row"], "test_identity": truth["identity_index"],
+                "corpus_expression": truth["expression_index"], "age_years": truth["age_years"],
+                "fitted_age_years": fit.age_years, "pose_euler_deg": [float(x) for x in truth["euler_deg"]],
+                "depth_cm": float(-truth["translation_cm"][2]), "face_width_px": fit.face.face_width_px,
+                "visible_texels": int(vis.sum()), "truth_rms_mm": float(np.sqrt(np.mean(gt[vis] ** 2))),
+                "detail_rmse_mm": rows,
+                "landmark_rmse_px": {
+                    "mediapipe": float(np.sqrt(((fit.face.landmarks_px - lm_true) ** 2).sum(1).mean())),
+                    "fitted": float(np.sqrt(((fit.landmark_fit.landmarks_px - lm_true) ** 2).sum(1).mean())),
+                },  # fmt: skip
+                "vertex_rms_mm": float(np.sqrt((dv**2).sum(1).mean())),
+                "vertex_rms_mm_centred": float(np.sqrt(((dv - dv.mean(0)) ** 2).sum(1).mean())),
+                "detail_stats": {"sdvae": fit.report["detail"], "pca128": pca_fit.stats},
+                "render_s": t_render, "fit_time_s": fit.report["time_s"], "fit_cpu_s": fit.report["cpu_s"],
+            }  # fmt: skip
+            cases.append(result)
+            say(f"case {k}: RMSE zero/PCA/SDVAE {rows['zero']:.4f}/{rows['pca128']:.4f}/{rows['sdvae']:.4f} mm; "
+                f"landmarks {result['landmark_rmse_px']['fitted']:.2f} px; vertices {result['vertex_rms_mm']:.2f} "
+                f"mm; render {t_render:.0f} s, fit {fit.report['total_s']:.0f} s")  # fmt: skip
+    photos = photo_runs(Path(cfg.photos) if cfg.photos else PHOTOS, mediapipe_model, model, dm, say)
+    return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "cases": cases,
+            "summary": _summary(cases), "photos": photos}  # fmt: skip
+
+
+def photo_runs(folder: Path, mediapipe_model, model, dm, say) -> list[dict]:
+    """fit-image end to end (fit and write) on every picture of a folder: success or the error, and the times."""
+    from ..errors import SdvaeError
+    from .photo import PhotoFitConfig, fit_photo, write_photo_fit
+
+    out = []
+    if not folder.is_dir():
+        return out
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() not in (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp"):
+            continue
+        t0 = time.perf_counter()
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                fit = fit_photo(p, PhotoFitConfig(mediapipe_model=mediapipe_model), model=model, detail_model=dm)
+                write_photo_fit(fit, tmp, model=model)
+            r = fit.report
+            row = {"photo": p.name, "ok": True, "total_s": time.perf_counter() - t0, "cpu_s": r["cpu_s"],
+                   "time_s": r["time_s"], "landmark_rmse_px": r["landmark_rmse_px"]["after"],
+                   "face_width_px": r["face_width_px"], "warnings": list(fit.warnings),
+                   "detail": {k: r["detail"][k] for k in ("pair_mse_zero", "pair_mse_fit", "age_years",
+                                                          "map_rms_mm", "evaluations")}}  # fmt: skip
+        except SdvaeError as e:
+            row = {"photo": p.name, "ok": False, "error": f"{type(e).__name__}: {e}", "total_s": time.perf_counter() - t0}
+        out.append(row)
+        say(f"photo {p.name}: " + (f"ok, {row['total_s']:.0f} s" if row["ok"] else row["error"]))
+    return out
+
+
+def _summary(cases: list[dict]) -> dict:
+    def mean(method):
+        return float(np.mean([c["detail_rmse_mm"][method] for c in cases]))
+
+    out = {f"{m}_mm": mean(m) for m in ("zero", "pca128", "sdvae")}
+    out["sdvae_over_zero"] = out["sdvae_mm"] / out["zero_mm"]
+    out["pca128_over_zero"] = out["pca128_mm"] / out["zero_mm"]
+    out["landmark_rmse_px"] = float(np.mean([c["landmark_rmse_px"]["fitted"] for c in cases]))
+    out["mediapipe_landmark_rmse_px"] = float(np.mean([c["landmark_rmse_px"]["mediapipe"] for c in cases]))
+    out["vertex_rms_mm"] = float(np.mean([c["vertex_rms_mm"] for c in cases]))
+    out["vertex_rms_mm_centred"] = float(np.mean([c["vertex_rms_mm_centred"] for c in cases]))
+    out["targets"] = {"sdvae_le_0.7_zero": out["sdvae_over_zero"] <= 0.7,
+                      "sdvae_below_pca128": out["sdvae_mm"] < out["pca128_mm"]}  # fmt: skip
+    return out
