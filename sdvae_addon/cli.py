@@ -139,7 +139,7 @@ def cmd_fetch(args) -> int:
 def cmd_bench(args) -> int:
     import importlib
 
-    mod = importlib.import_module(f".bench.{args.name}", __package__)
+    mod = importlib.import_module(f".bench.{args.name.replace('-', '_')}", __package__)
     result = mod.run(repeat=args.repeat)
     if args.json:
         print(json.dumps(result, indent=2))
@@ -489,9 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
         "frames of an animated face (Subsurf 1) with live details and with them off, their ratio, and the "
         "age / shape-key slider latency to the updated mesh (needs bpy). farm: frames/minute exporting 48 frames at "
         "Subdivision 2, one process against openjd run with two workers (needs bpy, openjd; one pass). fit: "
-        "fit-scan on a synthetic 50k-vertex scan, the time of each stage (target 60 s). Medians over --repeat runs.",
+        "fit-scan on a synthetic 50k-vertex scan, the time of each stage (target 60 s). fit-image: a real photo end "
+        "to end, the time of each stage (landmarks, shape, light, detail, write; target 20 s). Medians over --repeat "
+        "runs.",
     )
-    p.add_argument("name", choices=["facemodel", "synth", "decode", "frame", "farm", "fit"])
+    p.add_argument("name", choices=["facemodel", "synth", "decode", "frame", "farm", "fit", "fit-image"])
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeat", type=int, default=5, help="runs per timing (median reported)")
     p.set_defaults(func=cmd_bench)

@@ -126,10 +126,10 @@ def build_problem(model, verts_cam: np.ndarray, lighting: Lighting, rgb: np.ndar
 class _Energy:
     """Eq. 15's data term as a torch function of a (H, W) map in mm, over a fixed problem."""
 
-    def __init__(self, problem: ShadingProblem):
+    def __init__(self, problem: ShadingProblem, dtype=None):
         import torch
 
-        t = functools.partial(torch.as_tensor, dtype=torch.float32)
+        t = functools.partial(torch.as_tensor, dtype=dtype or torch.float32)
         self.p = problem
         self.base, self.normals = t(problem.base_cm), t(problem.normals)
         self.uv, self.w = t(problem.uv), t(problem.weights)
@@ -166,7 +166,7 @@ class _Energy:
 def energy_terms(problem: ShadingProblem, map_mm):
     """Σ over pairs and channels of the squared gradient-space residual, for a torch (H, W) map in mm (the
     unweighted data term; differentiable)."""
-    return (_Energy(problem).residuals(map_mm) ** 2).sum()
+    return (_Energy(problem, map_mm.dtype).residuals(map_mm) ** 2).sum()
 
 
 def _fit(problem: ShadingProblem, decode, code0, prior, age0_years: float, config: ShadingConfig):
