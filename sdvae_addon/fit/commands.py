@@ -189,9 +189,14 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--seed", type=whole(0), default=0, help="seed of the cases (default 0)")
     p.add_argument("--levels", type=whole(1), default=2, help="subdivision of the synthetic scans (default 2)")
     p.add_argument("--checkpoint", default="default", help="detail model")
-    p.add_argument("--corpus", default="data/corpus", metavar="DIR",
-                   help="image: the stored detail corpus (its TEST identities give the details; `make corpus`)")
-    p.add_argument("--photos", metavar="DIR", help="image: real photos to fit end to end (default ../shared/assets/"
-                   "photos)")
+    p.add_argument(
+        "--corpus",
+        default="data/corpus",
+        metavar="DIR",
+        help="image: the stored detail corpus (its TEST identities give the details; `make corpus`)",
+    )
+    p.add_argument(
+        "--photos", metavar="DIR", help="image: real photos to fit end to end (default ../shared/assets/photos)"
+    )
     p.add_argument("--mediapipe-model", metavar="FILE", help="image: face_landmarker.task (default: installed)")
     p.set_defaults(func=cmd_eval_fit)

@@ -205,7 +205,12 @@ def photo_runs(folder: Path, mediapipe_model, model, dm, say) -> list[dict]:
                    "detail": {k: r["detail"][k] for k in ("pair_mse_zero", "pair_mse_fit", "age_years",
                                                           "map_rms_mm", "evaluations")}}  # fmt: skip
         except SdvaeError as e:
-            row = {"photo": p.name, "ok": False, "error": f"{type(e).__name__}: {e}", "total_s": time.perf_counter() - t0}
+            row = {
+                "photo": p.name,
+                "ok": False,
+                "error": f"{type(e).__name__}: {e}",
+                "total_s": time.perf_counter() - t0,
+            }
         out.append(row)
         say(f"photo {p.name}: " + (f"ok, {row['total_s']:.0f} s" if row["ok"] else row["error"]))
     return out

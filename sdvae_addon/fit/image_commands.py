@@ -1,4 +1,4 @@
-"""`python -m sdvae_addon fit-image`: a photo to a posed, lit face model (imported only when it runs)."""
+"""`python -m sdvae_addon fit-image`: a photo to a posed, lit, detailed face model (imported only when it runs)."""
 
 from __future__ import annotations
 
@@ -37,11 +37,13 @@ def add_parsers(sub, whole) -> None:
     """Register fit-image on the CLI's subparsers (`whole` is cli._whole)."""
     p = sub.add_parser(
         "fit-image",
-        help="fit the face model to a photo: pose, identity, expression, SH light and its details from shading (paper §4.2)",
+        help="fit the face model to a photo: pose, identity, expression, SH light, details from shading (paper §4.2)",
         description="Find the largest face with MediaPipe, fit a perspective camera's pose and the face model's "
         "100 identity and 53 expression coefficients to its 68 landmarks (expression started from MediaPipe's "
         "blendshape scores), then 2nd-order SH light with a smooth albedo. Writes OUT/params.json, report.json, "
-        "fitted.obj (camera space, cm), then the detail model's identity code (and age, unless --age) from shading (paper eq. 15): detailed.obj, detail_map.exr (mm) and overlay.png (the fit over the photo, the shading residual).",
+        "fitted.obj (camera space, cm), then the detail model's identity code (and age, unless --age) from "
+        "shading (paper eq. 15): detailed.obj, detail_map.exr (mm) and overlay.png (the fit over the photo, the "
+        "shading residual).",
     )
     p.add_argument("image", help="the photo (JPEG, PNG, TIFF, WebP; grey, 16-bit, CMYK, RGBA and EXIF rotation ok)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
