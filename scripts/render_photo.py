@@ -13,6 +13,7 @@ PNG (view transform Standard).
 
 from __future__ import annotations
 
+import json
 import sys
 
 import numpy as np
@@ -129,7 +130,7 @@ def main() -> int:
     scene.render.image_settings.color_depth = "8"
     scene.render.filepath = out_png
     bpy.ops.render.render(write_still=True)
-    print('{"written": "%s"}' % out_png)
+    print(json.dumps({"written": out_png}))
     return 0
 
 
