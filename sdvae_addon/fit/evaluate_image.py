@@ -155,6 +155,10 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
             zero = np.zeros_like(gt)
             rows = {"zero": _rmse(zero, gt, vis), "pca128": _rmse(pca_fit.map_mm, gt, vis),
                     "sdvae": _rmse(fit.detail.map_mm, gt, vis)}  # fmt: skip
+            oracle = _true_geometry_fits(model, truth, rgb, dm, pca, n_train, fit.age_years)
+            ovis = oracle["visible"] & (face > 0.5)
+            rows_oracle = {"zero": _rmse(zero, gt, ovis), "pca128": _rmse(oracle["pca128"], gt, ovis),
+                           "sdvae": _rmse(oracle["sdvae"], gt, ovis)}  # fmt: skip
             lm_true = project(truth["vertices_cam"][model.landmark_vertices], truth["camera"])
             dv = (fit.vertices_cam - truth["vertices_cam"])[a : b + 1] * 10.0
             result = {
@@ -164,6 +168,7 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
                 "depth_cm": float(-truth["translation_cm"][2]), "face_width_px": fit.face.face_width_px,
                 "visible_texels": int(vis.sum()), "truth_rms_mm": float(np.sqrt(np.mean(gt[vis] ** 2))),
                 "detail_rmse_mm": rows,
+                "detail_rmse_mm_true_geometry": rows_oracle,
                 "landmark_rmse_px": {
                     "mediapipe": float(np.sqrt(((fit.face.landmarks_px - lm_true) ** 2).sum(1).mean())),
                     "fitted": float(np.sqrt(((fit.landmark_fit.landmarks_px - lm_true) ** 2).sum(1).mean())),
@@ -176,10 +181,26 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
             cases.append(result)
             say(f"case {k}: RMSE zero/PCA/SDVAE {rows['zero']:.4f}/{rows['pca128']:.4f}/{rows['sdvae']:.4f} mm; "
                 f"landmarks {result['landmark_rmse_px']['fitted']:.2f} px; vertices {result['vertex_rms_mm']:.2f} "
-                f"mm; render {t_render:.0f} s, fit {fit.report['total_s']:.0f} s")  # fmt: skip
+                f"mm; render {t_render:.0f} s, fit {fit.report['total_s']:.0f} s; on the true large-scale face "
+                + "/".join(f"{rows_oracle[m]:.4f}" for m in ("zero", "pca128", "sdvae")) + " mm")  # fmt: skip
     photos = photo_runs(Path(cfg.photos) if cfg.photos else PHOTOS, mediapipe_model, model, dm, say)
     return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "cases": cases,
             "summary": _summary(cases), "photos": photos}  # fmt: skip
+
+
+def _true_geometry_fits(model, truth, rgb, dm, pca, n_train, age_years) -> dict:
+    """A diagnostic: the detail step on the TRUE large-scale face (light fitted on it), which separates the
+    detail step's own error from the large-scale fit's misregistration."""
+    from .image_light import fit_lighting
+    from .photo import face_vertices
+    from .shading import build_problem, fit_shading_pca, fit_shading_sdvae, visible_texels
+
+    v, cam = truth["vertices_cam"], truth["camera"]
+    light = fit_lighting(v, model.topology.triangles(), rgb, cam, face_vertices(model))
+    problem = build_problem(model, v, light, rgb, cam)
+    sd = fit_shading_sdvae(problem, dm, truth["code"], age_years)
+    pc = fit_shading_pca(problem, pca, n_train)
+    return {"sdvae": sd.map_mm, "pca128": pc.map_mm, "visible": visible_texels(problem, dm.size)}
 
 
 def photo_runs(folder: Path, mediapipe_model, model, dm, say) -> list[dict]:
@@ -222,6 +243,9 @@ def _summary(cases: list[dict]) -> dict:
 
     out = {f"{m}_mm": mean(m) for m in ("zero", "pca128", "sdvae")}
     out["sdvae_over_zero"] = out["sdvae_mm"] / out["zero_mm"]
+    for m in ("zero", "pca128", "sdvae"):
+        out[f"{m}_true_geometry_mm"] = float(np.mean([c["detail_rmse_mm_true_geometry"][m] for c in cases]))
+    out["sdvae_over_zero_true_geometry"] = out["sdvae_true_geometry_mm"] / out["zero_true_geometry_mm"]
     out["pca128_over_zero"] = out["pca128_mm"] / out["zero_mm"]
     out["landmark_rmse_px"] = float(np.mean([c["landmark_rmse_px"]["fitted"] for c in cases]))
     out["mediapipe_landmark_rmse_px"] = float(np.mean([c["landmark_rmse_px"]["mediapipe"] for c in cases]))
