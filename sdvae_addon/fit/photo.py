@@ -188,13 +188,11 @@ def render_overlay(fit: PhotoFit, triangles: np.ndarray, alpha: float = 0.6) -> 
         pts = [tuple(p) for p in px[keep[i]]]
         draw.polygon(pts, fill=tuple(int(c) for c in colour[i]))
         mdraw.polygon(pts, fill=255)
-    if fit.detail is not None:  # the detailed face's visible vertices over the coarse one (about a pixel apart)
-        layer = np.asarray(layer).copy()
-        vis = fit.problem.usable
-        lum = np.asarray(_detailed_shading(fit), np.float64)[vis].mean(1)
-        grey = (np.clip(lum / max(np.quantile(lum, 0.98), 1e-6), 0, 1) ** (1 / 2.2) * 230).astype(np.uint8)
-        _splat(layer, project(fit.problem.base_cm[vis], cam), np.repeat(grey[:, None], 3, 1))
-        layer = Image.fromarray(layer)
+    if fit.detail is not None:  # the detailed face's quads where the detail fit used them, over the coarse face
+        lum = np.asarray(_detailed_shading(fit), np.float64).mean(1)
+        lum = lum / max(np.quantile(lum[fit.problem.usable], 0.98), 1e-6)
+        grey = (np.clip(lum, 0, 1) ** (1 / 2.2) * 230).astype(np.uint8)
+        _paint_quads(draw, fit, np.repeat(grey[:, None], 3, 1))
     photo = Image.fromarray(fit.rgb)
     out = Image.composite(Image.blend(photo, layer, alpha), photo, mask)
     d = ImageDraw.Draw(out)
@@ -214,31 +212,35 @@ def _detailed_shading(fit: PhotoFit):
         return _Energy(fit.problem).rendered(torch.as_tensor(fit.detail.map_mm)).numpy()
 
 
-def _splat(image: np.ndarray, px: np.ndarray, colours: np.ndarray) -> None:
-    """Paint (N, 3) uint8 colours at (N, 2) pixel positions into an (H, W, 3) image, 2 × 2 pixels each."""
-    h, w = image.shape[:2]
-    for dx in (0, 1):
-        for dy in (0, 1):
-            x = np.clip(np.floor(px[:, 0] - 0.5).astype(np.int64) + dx, 0, w - 1)
-            y = np.clip(np.floor(px[:, 1] - 0.5).astype(np.int64) + dy, 0, h - 1)
-            image[y, x] = colours
+def _paint_quads(draw, fit: PhotoFit, colours: np.ndarray) -> None:
+    """Paint the detail problem's quads whose corners are all usable, far to near, each the mean of its corners'
+    (N, 3) uint8 colours."""
+    p = fit.problem
+    quads = p.topology.corner_verts.astype(np.int64).reshape(-1, 4)
+    quads = quads[p.usable[quads].all(1)]
+    px = project(p.base_cm, fit.landmark_fit.camera)
+    fill = colours[quads].astype(np.float64).mean(1).astype(np.uint8)
+    for i in np.argsort(p.base_cm[quads].mean(1)[:, 2]):
+        draw.polygon([tuple(q) for q in px[quads[i]]], fill=tuple(int(c) for c in fill[i]))
 
 
 def residual_picture(fit: PhotoFit) -> np.ndarray:
     """(H, W, 3) uint8: the photo in dim grey with each used vertex's eq. 15 residual painted on it (mean |pair
     residual| of the fitted map, black 0 to yellow 3 σ, σ the zero map's RMS pair residual)."""
+    from PIL import Image, ImageDraw
+
     from .shading import vertex_residuals
 
     grey = fit.rgb.astype(np.float64).mean(2, keepdims=True).repeat(3, 2) * 0.35
     out = grey.astype(np.uint8)
     if fit.detail is None:
         return out
-    r = vertex_residuals(fit.problem, fit.detail.map_mm)
-    ok = np.isfinite(r)
-    t = np.clip(r[ok] / (3 * fit.detail.stats["sigma"]), 0, 1)
+    r = np.nan_to_num(vertex_residuals(fit.problem, fit.detail.map_mm))
+    t = np.clip(r / (3 * fit.detail.stats["sigma"]), 0, 1)
     colours = (np.stack([np.clip(2 * t, 0, 1), np.clip(2 * t - 0.6, 0, 1), 0.15 + 0 * t], 1) * 255).astype(np.uint8)
-    _splat(out, project(fit.problem.base_cm[ok], fit.landmark_fit.camera), colours)
-    return out
+    image = Image.fromarray(out)
+    _paint_quads(ImageDraw.Draw(image), fit, colours)
+    return np.asarray(image)
 
 
 def write_photo_fit(fit: PhotoFit, out_dir, model=None) -> dict[str, Path]:
