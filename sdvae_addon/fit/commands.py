@@ -117,7 +117,8 @@ def _eval_image(args) -> int:
     from ..paths import atomic_write_text
     from .evaluate_image import ImageEvalConfig, evaluate_photo_fits
 
-    cfg = ImageEvalConfig(cases=args.cases, seed=args.seed, corpus=args.corpus, photos=args.photos)
+    cfg = ImageEvalConfig(cases=args.cases, sampled_cases=args.sampled_cases, seed=args.seed, corpus=args.corpus,
+                          photos=args.photos)  # fmt: skip
     report = evaluate_photo_fits(cfg, checkpoint=args.checkpoint, mediapipe_model=args.mediapipe_model,
                                  progress=_printer())  # fmt: skip
     out = Path(args.out)
@@ -199,4 +200,11 @@ def add_parsers(sub, whole) -> None:
         "--photos", metavar="DIR", help="image: real photos to fit end to end (default ../shared/assets/photos)"
     )
     p.add_argument("--mediapipe-model", metavar="FILE", help="image: face_landmarker.task (default: installed)")
+    p.add_argument(
+        "--sampled-cases",
+        type=whole(0),
+        default=2,
+        metavar="N",
+        help="image: extra cases whose detail map the model decodes from a prior sample (default 2)",
+    )
     p.set_defaults(func=cmd_eval_fit)

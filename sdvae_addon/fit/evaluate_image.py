@@ -30,6 +30,8 @@ PHOTOS = Path(__file__).resolve().parents[3] / "shared" / "assets" / "photos"
 @dataclasses.dataclass(frozen=True)
 class ImageEvalConfig:
     cases: int = 5
+    sampled_cases: int = 2  # extra cases whose detail is decoded by the model itself (a prior sample): the
+    # pipeline's figure where the truth lies in the model's span, apart from how well the model covers the corpus
     seed: int = 0
     size_px: int = 512
     samples: int = 24  # Cycles samples per pixel (no denoiser: it would smooth the wrinkles away)
@@ -80,8 +82,9 @@ def render(scene: dict, out_png: Path) -> np.ndarray:
     return load_rgb(out_png)
 
 
-def make_case(model, corpus, k: int, cfg: ImageEvalConfig) -> dict:
-    """The truth and the Cycles scene of case k."""
+def make_case(model, corpus, k: int, cfg: ImageEvalConfig, detail_model=None) -> dict:
+    """The truth and the Cycles scene of case k (with `detail_model`: its decoded map of a prior sample, at the
+    corpus row's expression and age, replaces the corpus map)."""
     from scipy.spatial.transform import Rotation
 
     from .image_fit import Camera
@@ -94,6 +97,13 @@ def make_case(model, corpus, k: int, cfg: ImageEvalConfig) -> dict:
     euler = [rng.uniform(-20, 20), rng.uniform(-10, 10), rng.uniform(-5, 5)]
     rot = Rotation.from_euler("yxz", euler, degrees=True).as_matrix()
     t = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), -rng.uniform(45, 55)])
+    detail = corpus.map(row)
+    if detail_model is not None:
+        from ..corpus.anatomy import uv_anatomy
+
+        z = detail_model.sample(1, seed=1000 + k)[0]
+        mask = uv_anatomy(model, detail_model.size).face_mask
+        detail = (detail_model.decode(z, code, float(corpus.age[row])) * mask).astype(np.float32)
     v = np.asarray(model.vertices(identity.astype(np.float32), code.astype(np.float32)), np.float64)
     v_cam = v @ rot.T + t
     cam = Camera.for_picture(cfg.size_px, cfg.size_px)
@@ -102,13 +112,13 @@ def make_case(model, corpus, k: int, cfg: ImageEvalConfig) -> dict:
     scene = {
         "vertices_cm": v_cam, "corner_verts": topo.corner_verts, "poly_offsets": topo.poly_offsets,
         "uvs": topo.uvs, "corner_uvs": topo.corner_uvs, "skin_weights": model.skin_mask(),
-        "map_mm": corpus.map(row), "albedo": albedo_texture(rng), "levels": cfg.render_levels,
+        "map_mm": detail, "albedo": albedo_texture(rng), "levels": cfg.render_levels,
         "focal_px": cam.focal_px, "width": cam.width, "height": cam.height,
         "sun_direction": towards / np.linalg.norm(towards), "sun_strength": rng.uniform(2.5, 3.5),
         "sun_angle_deg": 10.0, "world_rgb": np.full(3, rng.uniform(0.2, 0.35)), "samples": cfg.samples, "seed": k,
     }  # fmt: skip
     truth = {"row": row, "identity_index": int(corpus.identity[row]), "expression_index": int(corpus.expression[row]),
-             "age_years": float(corpus.age[row]), "map_mm": corpus.map(row), "identity": identity, "code": code,
+             "age_years": float(corpus.age[row]), "map_mm": detail, "identity": identity, "code": code,
              "rotation": rot, "translation_cm": t, "vertices_cam": v_cam, "camera": cam,
              "euler_deg": euler}  # fmt: skip
     return {"scene": scene, "truth": truth}
@@ -142,8 +152,9 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
     a, b = model.parts["face"]
     cases = []
     with tempfile.TemporaryDirectory(prefix="sdvae-eval-image-") as tmp:
-        for k in range(cfg.cases):
-            case = make_case(model, corpus, k, cfg)
+        for k in range(cfg.cases + cfg.sampled_cases):
+            sampled = k >= cfg.cases
+            case = make_case(model, corpus, k, cfg, detail_model=dm if sampled else None)
             truth = case["truth"]
             t0 = time.perf_counter()
             rgb = render(case["scene"], Path(tmp) / f"case{k}.png")
@@ -162,7 +173,8 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
             lm_true = project(truth["vertices_cam"][model.landmark_vertices], truth["camera"])
             dv = (fit.vertices_cam - truth["vertices_cam"])[a : b + 1] * 10.0
             result = {
-                "case": k, "corpus_row": truth["row"], "test_identity": truth["identity_index"],
+                "case": k, "detail_source": "model sample" if sampled else "corpus test map",
+                "corpus_row": truth["row"], "test_identity": truth["identity_index"],
                 "corpus_expression": truth["expression_index"], "age_years": truth["age_years"],
                 "fitted_age_years": fit.age_years, "pose_euler_deg": [float(x) for x in truth["euler_deg"]],
                 "depth_cm": float(-truth["translation_cm"][2]), "face_width_px": fit.face.face_width_px,
@@ -179,13 +191,17 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
                 "render_s": t_render, "fit_time_s": fit.report["time_s"], "fit_cpu_s": fit.report["cpu_s"],
             }  # fmt: skip
             cases.append(result)
-            say(f"case {k}: RMSE zero/PCA/SDVAE {rows['zero']:.4f}/{rows['pca128']:.4f}/{rows['sdvae']:.4f} mm; "
+            say(f"case {k} ({result['detail_source']}): RMSE zero/PCA/SDVAE "
+                f"{rows['zero']:.4f}/{rows['pca128']:.4f}/{rows['sdvae']:.4f} mm; "
                 f"landmarks {result['landmark_rmse_px']['fitted']:.2f} px; vertices {result['vertex_rms_mm']:.2f} "
                 f"mm; render {t_render:.0f} s, fit {fit.report['total_s']:.0f} s; on the true large-scale face "
                 + "/".join(f"{rows_oracle[m]:.4f}" for m in ("zero", "pca128", "sdvae")) + " mm")  # fmt: skip
     photos = photo_runs(Path(cfg.photos) if cfg.photos else PHOTOS, mediapipe_model, model, dm, say)
-    return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "cases": cases,
-            "summary": _summary(cases), "photos": photos}  # fmt: skip
+    corpus_cases = [c for c in cases if c["detail_source"] == "corpus test map"]
+    sampled_cases = [c for c in cases if c["detail_source"] == "model sample"]
+    return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "cases": corpus_cases,
+            "summary": _summary(corpus_cases), "sampled_cases": sampled_cases,
+            "sampled_summary": _summary(sampled_cases) if sampled_cases else None, "photos": photos}  # fmt: skip
 
 
 def _true_geometry_fits(model, truth, rgb, dm, pca, n_train, age_years) -> dict:
