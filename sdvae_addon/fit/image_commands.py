@@ -19,6 +19,11 @@ def cmd_fit_image(args) -> int:
     lm = r["landmark_rmse_px"]
     print(f"face {r['face_width_px']:.0f} px wide; landmark RMSE {lm['before']:.2f} -> {lm['after']:.2f} px; "
           f"light RMSE {r['lighting']['rmse_linear']:.3f} (linear)", file=sys.stderr)  # fmt: skip
+    if "detail" in r:
+        d = r["detail"]
+        print(f"detail (eq. 15, {d['pairs']} pairs): pair residual MSE {d['pair_mse_zero']:.3g} (zero map) -> "
+              f"{d['pair_mse_fit']:.3g}, age {d['age_years']:.0f}, map RMS {d['map_rms_mm']:.3f} mm",
+              file=sys.stderr)  # fmt: skip
     print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in r["time_s"].items()), file=sys.stderr)
     if args.json:
         print(json.dumps(r, indent=1))
