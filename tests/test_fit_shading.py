@@ -54,6 +54,14 @@ def test_energy_gradient_matches_finite_differences():
     assert float(g.abs().max()) > 1e-3  # the map moves the energy
 
 
+def test_too_few_pairs_is_a_fit_error(detail_model):
+    from sdvae_addon.errors import FitError
+
+    p = dataclasses.replace(_grid_problem(), pairs=np.zeros((0, 2), np.int64))
+    with pytest.raises(FitError, match="only 0 visible, lit vertex pairs"):
+        shading.fit_shading_sdvae(p, detail_model, np.zeros(53), 40.0)
+
+
 def test_quad_normals_match_blenders():
     p = _grid_problem()
     n = shading._Energy(p).normals_of(torch.as_tensor(p.base_cm, dtype=torch.float32)).numpy()

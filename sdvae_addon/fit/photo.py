@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ShapeError
+from ..errors import FitError, ShapeError
 from ..paths import atomic_path, atomic_write_text
 from .image import PhotoFace, PhotoLandmarker, expression_from_blendshapes, load_rgb
 from .image_fit import Camera, LandmarkFit, fit_landmarks_2d, posed_vertices, project
@@ -29,7 +29,7 @@ DEFAULT_AGE = 40.0
 @dataclasses.dataclass(frozen=True)
 class PhotoFitConfig:
     focal_mm: float | None = None  # 36 mm-equivalent; None: 50 mm
-    age_years: float | None = None  # recorded for the detail step; None: DEFAULT_AGE
+    age_years: float | None = None  # the detail map's age; None: fitted by the detail step, from DEFAULT_AGE
     iterations: int = 60  # LBFGS iterations per shape round
     min_face_px: float = 100.0
     mediapipe_model: str | None = None
@@ -95,6 +95,7 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
     times["lighting"] = time.perf_counter() - t0
     age = DEFAULT_AGE if config.age_years is None else float(config.age_years)
     detail = problem = None
+    warnings = list(face.warnings)
     if config.detail:
         from .shading import build_problem, fit_shading_sdvae
 
@@ -107,9 +108,13 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
         t0 = time.perf_counter()
         shading_cfg = dataclasses.replace(config.shading, fit_age=config.shading.fit_age and config.age_years is None)
         problem = build_problem(model, verts, lighting, rgb, camera, shading_cfg)
-        detail = fit_shading_sdvae(problem, detail_model, fit.expression, age, shading_cfg)
+        try:
+            detail = fit_shading_sdvae(problem, detail_model, fit.expression, age, shading_cfg)
+            age = detail.age_years
+        except FitError as e:  # the large-scale fit stands; the map stays zero
+            warnings.append(f"no detail fit: {e}")
+            problem = None
         times["detail"] = time.perf_counter() - t0
-        age = detail.age_years
     report = {
         "image": what,
         "size_px": [int(rgb.shape[1]), int(rgb.shape[0])],
@@ -128,12 +133,13 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
         "cpu_s": time.process_time() - cpu0,  # wall time on a shared machine can be many times the CPU time
     }
     if detail is None:
-        report["stages_missing"] = ["detail (paper eq. 15): switched off, the detail map is zero"]
+        report["stages_missing"] = ["detail (paper eq. 15): " + ("switched off" if not config.detail else
+                                    "too few usable pairs") + ", the detail map is zero"]  # fmt: skip
     else:
         report["detail"] = dict(detail.stats, age_years=detail.age_years, age_fitted=shading_cfg.fit_age,
                                 levels=shading_cfg.levels, vertices=int(len(problem.base_cm)),
                                 map_rms_mm=float(np.sqrt(np.mean(detail.map_mm**2))))  # fmt: skip
-    return PhotoFit(rgb, face, fit, lighting, verts, e0, age, report, face.warnings, detail, problem)
+    return PhotoFit(rgb, face, fit, lighting, verts, e0, age, report, tuple(warnings), detail, problem)
 
 
 def params_dict(fit: PhotoFit, expression_names) -> dict:

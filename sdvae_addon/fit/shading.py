@@ -21,6 +21,7 @@ import functools
 import numpy as np
 
 from ..detail.compose import CornerIndex, sample_map, vertex_normals
+from ..errors import FitError
 from ..facemodel.base import FaceTopology
 from ..model import normalise_age
 from .detail_fit import _unnormalise
@@ -29,6 +30,7 @@ from .image_light import Lighting, sample_bilinear, sh_basis, srgb_to_linear, vi
 from .mesh import boundary_vertices
 
 MM_PER_CM = 10.0
+MIN_PAIRS = 500  # fewer usable pairs (a tiny, hidden or unlit face) say nothing about the details
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,8 +177,11 @@ def _fit(problem: ShadingProblem, decode, code0, prior, age0_years: float, confi
     import torch
 
     t0 = time.perf_counter()
+    if len(problem.pairs) < MIN_PAIRS:
+        raise FitError(f"only {len(problem.pairs)} visible, lit vertex pairs on the face (need {MIN_PAIRS}) for the "
+                       "detail step: use a larger, frontal, evenly lit photo")  # fmt: skip
     en = _Energy(problem)
-    pairs = max(len(problem.pairs), 1)
+    pairs = len(problem.pairs)
     with torch.no_grad():
         zero = torch.zeros_like(decode(code0, torch.tensor([0.0]))[0, 0])
         sigma2 = float((en.residuals(zero) ** 2).mean()) + 1e-12
