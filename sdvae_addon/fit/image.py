@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputFileError, LandmarkError, MissingDependencyError
+from ..errors import InputFileError, LandmarkError, MissingDependencyError, ShapeError
 from .landmarks import LandmarkTable, load_landmark_table
 from .mediapipe_model import NUM_POINTS, locate_face_landmarker, mediapipe_missing_message
 
@@ -111,14 +111,19 @@ def expression_from_blendshapes(scores: dict[str, float], ict_names: Sequence[st
 
 
 class PhotoLandmarker:
-    """MediaPipe's face landmarker with blendshapes, several faces: `with PhotoLandmarker() as f: f(rgb)`."""
+    """MediaPipe's face landmarker with blendshapes, several faces: `with PhotoLandmarker() as f: f(rgb)`.
+
+    With `video=True` it runs in MediaPipe's VIDEO mode (frames in order, each call with its `timestamp_ms`, which
+    must increase): the face found on one frame seeds the next, so the detector runs only when tracking is lost.
+    """
 
     def __init__(self, model_path: str | os.PathLike | None = None, table: LandmarkTable | None = None,
-                 min_face_px: float = MIN_FACE_PX, min_score: float = 0.3):  # fmt: skip
+                 min_face_px: float = MIN_FACE_PX, min_score: float = 0.3, video: bool = False):  # fmt: skip
         self.model_path = locate_face_landmarker(model_path)
         self.table = table or load_landmark_table()
         self.min_face_px = float(min_face_px)
         self.min_score = float(min_score)
+        self.video = bool(video)
         self._task = None
 
     def __enter__(self) -> PhotoLandmarker:
@@ -134,6 +139,7 @@ class PhotoLandmarker:
             output_face_blendshapes=True,
             min_face_detection_confidence=self.min_score,
             min_face_presence_confidence=self.min_score,
+            running_mode=vision.RunningMode.VIDEO if self.video else vision.RunningMode.IMAGE,
         )
         self._task = vision.FaceLandmarker.create_from_options(options)
         return self
@@ -143,13 +149,19 @@ class PhotoLandmarker:
             self._task.close()
         self._task = None
 
-    def __call__(self, rgb: np.ndarray, what: str = "the photo") -> PhotoFace:
-        """The largest face on an (H, W, 3) uint8 picture; LandmarkError when there is none or it is too small."""
+    def __call__(self, rgb: np.ndarray, what: str = "the photo", timestamp_ms: int | None = None) -> PhotoFace:
+        """The largest face on an (H, W, 3) uint8 picture; LandmarkError when there is none or it is too small.
+        In VIDEO mode `timestamp_ms` is the frame's time (increasing from call to call)."""
         if self._task is None:
             raise RuntimeError("PhotoLandmarker is used outside its `with` block")
         h, w = rgb.shape[:2]
         image = self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb, np.uint8))
-        r = self._task.detect(image)
+        if self.video:
+            if timestamp_ms is None:
+                raise ShapeError("a VIDEO-mode landmarker needs each frame's timestamp_ms")
+            r = self._task.detect_for_video(image, int(timestamp_ms))
+        else:
+            r = self._task.detect(image)
         if not r.face_landmarks:
             raise LandmarkError(
                 f"no face found on {what} ({w}x{h} px): use a photo where the face is visible, lit and at least "

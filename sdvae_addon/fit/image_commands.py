@@ -1,7 +1,9 @@
-"""`python -m sdvae_addon fit-image`: a photo to a posed, lit face model (imported only when it runs)."""
+"""`python -m sdvae_addon fit-image` (a photo to a posed, lit face model) and `track` (a video to one identity and
+per-frame pose and expression); their modules are imported only when they run."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
@@ -24,6 +26,48 @@ def cmd_fit_image(args) -> int:
         print(json.dumps(r, indent=1))
     else:
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+class EtaPrinter:
+    """Progress on stderr: `stage done/total (percent), seconds a frame, ETA`, at most twice a second."""
+
+    def __init__(self, stream=None):
+        import time
+
+        self._time = time.perf_counter
+        self.stream = stream or sys.stderr
+        self.stage, self.t0, self.n0, self.last = None, 0.0, 0, 0.0
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        now = self._time()
+        if stage != self.stage:
+            self.stage, self.t0, self.n0, self.last = stage, now, done - 1, 0.0
+        if now - self.last < 0.5 and done < total:
+            return
+        self.last = now
+        rate = (now - self.t0) / max(done - self.n0, 1)
+        end = "\n" if done >= total else ""
+        print(f"\r{stage} {done}/{total} ({100 * done / max(total, 1):.0f} %) {rate:.2f} s/frame, "
+              f"ETA {rate * (total - done):.0f} s   ", end=end, file=self.stream, flush=True)  # fmt: skip
+
+
+def cmd_track(args) -> int:
+    from .video import TrackConfig, parse_frames, track_video
+
+    cfg = TrackConfig(frames=parse_frames(args.frames) if args.frames else None, keyframes=args.keyframes,
+                      focal_mm=args.focal_mm, age_years=args.age, video_mode=args.video_mode,
+                      overlay=args.overlay, mediapipe_model=args.mediapipe_model)  # fmt: skip
+    r = track_video(args.video, args.out, cfg, progress=EtaPrinter())
+    lm = r["landmark_rmse_px"]
+    missing = r["frames_without_face"]
+    print(f"{r['frames_with_face']}/{r['frames_tracked']} frames with a face; landmark RMSE median "
+          f"{lm['median']:.2f} px (p90 {lm['p90']:.2f}); {r['seconds_per_frame_after_identity']:.3f} s a frame "
+          f"after the identity fit (target {r['target_s_per_frame']} s)", file=sys.stderr)  # fmt: skip
+    if missing:
+        print(f"warning: no face on {len(missing)} frames ({missing[0]}-{missing[-1]}): interpolated",
+              file=sys.stderr)  # fmt: skip
+    print(json.dumps(r, indent=1) if args.json else f"wrote {args.out}")
     return 0
 
 
@@ -51,3 +95,25 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--mediapipe-model", metavar="FILE", help="face_landmarker.task (default: the installed one)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_fit_image)
+
+    p = sub.add_parser(
+        "track",
+        help="track a video: one identity, per-frame pose and expression (paper §4.2), resumable",
+        description="Read the frames in order, find MediaPipe's landmarks and blendshape scores on each, fit one "
+        "identity jointly on a few near-frontal, well-lit keyframes, then each frame's pose and expression "
+        "(started from the previous frame), One-Euro filtered; frames without a face are interpolated. Writes "
+        "OUT/params.json (per frame), identity.json, overlay.mp4 and report.json (timings per stage). A rerun "
+        "with the same arguments continues where a killed run stopped.",
+    )
+    p.add_argument("video", help="the video (anything OpenCV reads at a constant frame rate)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (also the resume state)")
+    p.add_argument("--frames", metavar="A-B", help="first and last frame, inclusive, 0-based (default: all)")
+    p.add_argument("--keyframes", type=whole(1), default=5, metavar="N", help="frames the identity is fitted on")
+    p.add_argument("--focal-mm", type=float, metavar="F", help="focal length, 36 mm-sensor equivalent (default 50)")
+    p.add_argument("--age", type=_age, metavar="YEARS", help="the performer's age for the details (default 40)")
+    p.add_argument("--video-mode", action=argparse.BooleanOptionalAction, default=True,
+                   help="MediaPipe's VIDEO mode (tracking between frames); --no-video-mode detects every frame")
+    p.add_argument("--overlay", action=argparse.BooleanOptionalAction, default=True, help="write overlay.mp4")
+    p.add_argument("--mediapipe-model", metavar="FILE", help="face_landmarker.task (default: the installed one)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_track)
