@@ -149,8 +149,10 @@ class PhotoLandmarker:
             self._task.close()
         self._task = None
 
-    def __call__(self, rgb: np.ndarray, what: str = "the photo", timestamp_ms: int | None = None) -> PhotoFace:
-        """The largest face on an (H, W, 3) uint8 picture; LandmarkError when there is none or it is too small.
+    def __call__(self, rgb: np.ndarray, what: str = "the photo", timestamp_ms: int | None = None,
+                 near_px: Sequence[float] | None = None) -> PhotoFace:  # fmt: skip
+        """The largest face on an (H, W, 3) uint8 picture (with `near_px` (x, y): the face whose box centre is
+        nearest it, to follow one face through a video); LandmarkError when there is none or it is too small.
         In VIDEO mode `timestamp_ms` is the frame's time (increasing from call to call)."""
         if self._task is None:
             raise RuntimeError("PhotoLandmarker is used outside its `with` block")
@@ -171,8 +173,11 @@ class PhotoLandmarker:
         widths = [float(f[:, 0].max() - f[:, 0].min()) for f in faces]
         heights = [float(f[:, 1].max() - f[:, 1].min()) for f in faces]
         best = int(np.argmax(np.array(widths) * np.array(heights)))
+        if near_px is not None:
+            centres = np.array([(f.min(0) + f.max(0)) / 2 for f in faces])
+            best = int(np.argmin(np.linalg.norm(centres - np.asarray(near_px, np.float64), axis=1)))
         warnings = []
-        if len(faces) > 1:
+        if len(faces) > 1 and near_px is None:
             others = ", ".join(f"{widths[i]:.0f}" for i in range(len(faces)) if i != best)
             warnings.append(
                 f"{len(faces)} faces on {what}: fitted the largest ({widths[best]:.0f} px wide; others {others} px); "

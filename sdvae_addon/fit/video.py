@@ -47,6 +47,7 @@ FORMAT = "sdvae-track-1"
 FILES = {"manifest": "track.json", "landmarks": "landmarks.jsonl", "identity": "identity.json",
          "fits": "fits.jsonl", "params": "params.json", "overlay": "overlay.mp4", "report": "report.json"}  # fmt: skip
 TARGET_S_PER_FRAME = 0.62  # the paper's tracking time per frame (RTX 2080 Ti)
+FOLLOW_S = 1.0  # a face found within this time of the tracked one must be near it (else: another person)
 RATE_TOLERANCE = 0.25  # a frame interval this far (as a fraction) from 1/fps means a variable frame rate
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -215,6 +216,14 @@ def _inputs_hash(info: VideoInfo, config: TrackConfig, model_path: Path, first: 
                        first=first, last=last, config=config.inputs())  # fmt: skip
 
 
+def same_face(last: dict, centre_px: np.ndarray, width_px: float) -> bool:
+    """Whether a face found at `centre_px`, `width_px` wide, is the one tracked so far (`last`: its latest
+    record): its centre within one face width of the last one and its width within a factor 1.5."""
+    w0 = float(last["face_width_px"])
+    near = np.linalg.norm(np.asarray(centre_px) - np.asarray(last["centre_px"])) <= max(w0, width_px)
+    return bool(near and 1 / 1.5 <= width_px / w0 <= 1.5)
+
+
 def _landmark_stage(info, first, last, config, paths, names, progress, stats) -> list[dict]:
     from .image import PhotoLandmarker, expression_from_blendshapes
 
@@ -223,14 +232,22 @@ def _landmark_stage(info, first, last, config, paths, names, progress, stats) ->
         return records
     start = records[-1]["frame"] + 1 if records else first
     stats["landmarks_resumed_at"] = start if records else None
+    last_face = next((r for r in reversed(records) if r["found"]), None)  # the face followed through the clip
     with PhotoLandmarker(config.mediapipe_model, min_face_px=config.min_face_px, video=config.video_mode) as finder:
         t_read = time.perf_counter()
         for frame, rgb in iter_frames(info.path, start, last):
             read_s = time.perf_counter() - t_read
             t0 = time.perf_counter()
             rec = {"frame": frame, "time_s": float(info.times_s[frame]), "found": False}
+            if last_face is not None and rec["time_s"] - last_face["time_s"] > FOLLOW_S:
+                last_face = None  # a face after a long gap may have moved anywhere: the largest is taken again
             try:
-                face = finder(rgb, f"frame {frame}", timestamp_ms=int(round(info.times_s[frame] * 1000)))
+                face = finder(rgb, f"frame {frame}", timestamp_ms=int(round(info.times_s[frame] * 1000)),
+                              near_px=None if last_face is None else last_face["centre_px"])  # fmt: skip
+                centre = (face.points_px.min(0) + face.points_px.max(0)) / 2
+                if last_face is not None and not same_face(last_face, centre, face.face_width_px):
+                    raise LandmarkError(f"frame {frame}: only another face ({face.face_width_px:.0f} px wide at "
+                                        f"{centre.round().tolist()}) than the one tracked")  # fmt: skip
             except LandmarkError as e:
                 rec["reason"] = str(e)
             else:
@@ -240,7 +257,9 @@ def _landmark_stage(info, first, last, config, paths, names, progress, stats) ->
                 e0, _ = expression_from_blendshapes(face.blendshapes, names)
                 rec.update(found=True, landmarks_px=face.landmarks_px.tolist(), expression0=e0.tolist(),
                            face_width_px=face.face_width_px, asymmetry=frontal_asymmetry(face.landmarks_px),
-                           light=light_score(luma), faces_found=face.faces_found)  # fmt: skip
+                           light=light_score(luma), faces_found=face.faces_found,
+                           centre_px=centre.tolist())  # fmt: skip
+                last_face = rec
             rec["seconds"] = {"read": read_s, "landmarks": time.perf_counter() - t0}
             append_record(paths["landmarks"], rec)
             records.append(rec)
