@@ -144,7 +144,36 @@ def _link(context, objects, active) -> None:
     context.view_layer.objects.active = active
 
 
-def create_photo_face(context, model, params: dict, image: bpy.types.Image, *, checkpoint: str = "default",
+def load_photo(path) -> bpy.types.Image:
+    """The photo as an image datablock (an already loaded one is reused)."""
+    try:
+        return bpy.data.images.load(str(path), check_existing=True)
+    except RuntimeError as e:
+        raise InputFileError(f"{path}: Blender cannot load this picture ({e})") from None
+
+
+def photo_source(image: bpy.types.Image):
+    """What the core's photo fit reads for an image datablock: its file when it has one on disk (EXIF
+    orientation, 16-bit and CMYK handled by the core's loader), else its pixels as (H, W, 3) uint8 sRGB."""
+    from pathlib import Path
+
+    if image.source == "FILE" and image.packed_file is None and image.filepath:
+        p = Path(bpy.path.abspath(image.filepath, library=image.library))
+        if p.is_file():
+            return p
+    w, h = image.size
+    if w < 1 or h < 1:
+        raise InputFileError(f"image {image.name!r} has no pixels (size {w}x{h})")
+    px = np.empty(w * h * image.channels, np.float32)
+    image.pixels.foreach_get(px)
+    px = px.reshape(h, w, image.channels)[::-1]  # Blender's rows start at the bottom
+    rgb = px[..., :3] if image.channels >= 3 else np.repeat(px[..., :1], 3, axis=2)
+    if image.is_float:  # float buffers hold linear values: encode to sRGB as the fit expects
+        rgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(np.clip(rgb, 0, None), 1 / 2.4) - 0.055)
+    return np.ascontiguousarray(np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8))
+
+
+def create_photo_face(context, model, params: dict, image: bpy.types.Image | None, *, checkpoint: str = "default",
                       seed: int = 0, level: int = 1, name: str = "Photo SDVAE") -> tuple:  # fmt: skip
     """The face (identity in the mesh, expression on its shape keys, age, pose) and its camera with `image` as
     background, from a photo fit's params (params.json's layout). Returns (face, camera); nothing is left behind
@@ -166,8 +195,9 @@ def create_photo_face(context, model, params: dict, image: bpy.types.Image, *, c
         try:
             cam = _new_camera(context, f"{name} Camera", camera)
             created += [(bpy.data.cameras, cam.data), (bpy.data.objects, cam)]
-            bg = cam.data.background_images.new()
-            bg.source, bg.image, bg.alpha, bg.display_depth = "IMAGE", image, 1.0, "BACK"
+            if image is not None:
+                bg = cam.data.background_images.new()
+                bg.source, bg.image, bg.alpha, bg.display_depth = "IMAGE", image, 1.0, "BACK"
             ob = face_object.build_face_object(context, model, name=name, level=level, identity=identity)
             try:
                 sl = face_object.scale_length(context.scene)

@@ -59,6 +59,9 @@ class VIEW3D_PT_sdvae_face(_SDVAEPanel, bpy.types.Panel):
                 for line in fitting_missing():
                     box.label(text=line, icon="ERROR")
                 draw_mediapipe_model(box)
+            row = layout.row(align=True)
+            row.operator("sdvae.fit_image", icon="IMAGE_DATA")
+            row.operator("sdvae.track_video", icon="SEQUENCE")
             layout.label(text="Select an SDVAE face", icon="INFO")
             return
         props = ob.sdvae
