@@ -86,7 +86,7 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
                 params = json.loads(path.read_text())
             except (OSError, ValueError) as e:
                 raise InputFileError(f"{path}: not a readable params.json ({e})") from None
-            photo = Path(str(params.get("image") or "")) if isinstance(params, dict) else Path()
+            photo = Path(str(params.get("image") or _report_image(path))) if isinstance(params, dict) else Path()
             image = photo_fit.load_photo(photo) if photo.is_file() else None
             return params, image, (), f"imported {path.name}"
         missing = dependencies.fitting_missing()
@@ -111,3 +111,13 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
             image = photo_fit.load_photo(path)
         lm = fit.report["landmark_rmse_px"]["after"]
         return params, image, fit.warnings, f"landmarks within {lm:.1f} px, focal {fit.landmark_fit.camera.focal_mm:.0f} mm"
+
+
+def _report_image(params_path) -> str:
+    """The photo a fit-image folder was made from (its report.json's `image`), or ""."""
+    import json
+
+    try:
+        return str(json.loads(params_path.with_name("report.json").read_text()).get("image") or "")
+    except (OSError, ValueError, AttributeError):
+        return ""

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 bpy = pytest.importorskip("bpy")
 
-PHOTO = SHARED / "assets" / "photos" / "astronaut_eileen_collins.png"
+PHOTO = SHARED / "assets" / "photos" / "obama_official_portrait.jpg"
 CLIP = SHARED / "assets" / "video" / "tears_of_steel_clip01_10s.mp4"
 DATA = ("objects", "meshes", "images", "textures", "materials", "cameras", "actions", "movieclips")
 
@@ -49,7 +49,7 @@ def _landmarks_through_camera(ob, cam, model) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def photo_fit(ict_model, tmp_path_factory):
-    """The core's fit of the astronaut photo and its params.json (written by `fit-image`'s writer)."""
+    """The core's fit of the Obama portrait and its params.json (written by `fit-image`'s writer)."""
     pytest.importorskip("mediapipe")
     if not PHOTO.is_file():
         pytest.skip(f"{PHOTO} not available")
@@ -62,18 +62,18 @@ def photo_fit(ict_model, tmp_path_factory):
 
 
 def test_fit_image_places_face_and_camera_as_fitted(clean_scene, addon, ict_model, photo_fit):
-    """Importing the fit's params.json: a face and a camera; the camera is the scene's, 512x512, 50 mm on a 36 mm
+    """Importing the fit's params.json: a face and a camera; the camera is the scene's, 910x1137, 50 mm on a 36 mm
     sensor, the photo as its background; the face's landmarks seen through it lie within 0.3 px of the fit's."""
     fit, params = photo_fit
     assert bpy.ops.sdvae.fit_image(filepath=str(params)) == {"FINISHED"}
     ob = bpy.context.active_object
     cam = bpy.context.scene.camera
     assert ob.sdvae.is_face and cam is not None and cam.type == "CAMERA"
-    assert (bpy.context.scene.render.resolution_x, bpy.context.scene.render.resolution_y) == (512, 512)
+    assert (bpy.context.scene.render.resolution_x, bpy.context.scene.render.resolution_y) == (910, 1137)
     assert cam.data.lens == pytest.approx(fit.landmark_fit.camera.focal_mm, rel=1e-6)
     assert cam.data.sensor_width == 36.0
     bg = cam.data.background_images[0]
-    assert bg.image is not None and bg.image.size[:] == (512, 512)
+    assert bg.image is not None and bg.image.size[:] == (910, 1137)
     keys = ob.data.shape_keys.key_blocks
     for name, v in zip(ict_model.expression_names, fit.landmark_fit.expression, strict=True):
         assert keys[name].value == pytest.approx(v, abs=1e-6)
@@ -91,7 +91,7 @@ def test_fit_image_fits_a_photo_file(clean_scene, addon, ict_model):
     assert bpy.ops.sdvae.fit_image(filepath=str(PHOTO), age_years=35.0) == {"FINISHED"}
     after, (w, h, cam, *_) = _state()
     assert after["objects"] == before["objects"] + 2 and after["cameras"] == before["cameras"] + 1
-    assert (w, h) == (512, 512) and cam.data.background_images[0].image.filepath.endswith(PHOTO.name)
+    assert (w, h) == (910, 1137) and cam.data.background_images[0].image.filepath.endswith(PHOTO.name)
     assert bpy.context.active_object.sdvae.age_years == pytest.approx(35.0)
 
 
