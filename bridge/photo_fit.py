@@ -38,7 +38,9 @@ def _check_camera(camera: dict) -> dict:
         out = {k: float(camera[k]) for k in ("focal_px", "cx_px", "cy_px")}
         out.update(width=int(camera["width"]), height=int(camera["height"]))
     except (KeyError, TypeError, ValueError) as e:
-        raise InputFileError(f"the fit's camera is incomplete ({e}): expected focal_px, cx_px, cy_px, width, height")
+        raise InputFileError(
+            f"the fit's camera is incomplete ({e}): expected focal_px, cx_px, cy_px, width, height"
+        ) from None
     if out["width"] < 1 or out["height"] < 1 or not out["focal_px"] > 0:
         raise InputFileError(f"the fit's camera is invalid: {camera}")
     return out
@@ -66,7 +68,8 @@ def scene_restored_on_failure(context):
     scene, vl = context.scene, context.view_layer
     r = scene.render
     saved = (r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y,
-             scene.camera, scene.frame_start, scene.frame_end, vl.objects.active, list(vl.objects.selected))  # fmt: skip
+             scene.camera, scene.frame_start, scene.frame_end, vl.objects.active,
+             list(vl.objects.selected))  # fmt: skip
     try:
         yield
     except BaseException:
@@ -127,8 +130,8 @@ def _remove_animated_face(ob, materials_before) -> None:
     """remove_face, and the actions its keyframes made."""
     from .scan_fit import remove_face
 
-    actions = [idb.animation_data.action for idb in (ob, ob.data.shape_keys)
-               if idb is not None and idb.animation_data is not None and idb.animation_data.action is not None]  # fmt: skip
+    owners = [idb for idb in (ob, ob.data.shape_keys) if idb is not None and idb.animation_data is not None]
+    actions = [idb.animation_data.action for idb in owners if idb.animation_data.action is not None]
     remove_face(ob, materials_before)
     for a in actions:
         if a.users == 0:
@@ -186,7 +189,9 @@ def create_photo_face(context, model, params: dict, image: bpy.types.Image | Non
         age = float(params.get("age_years", 40.0))
         camera = params["camera"]
     except (KeyError, TypeError, ValueError) as e:
-        raise InputFileError(f"not a photo fit's parameters (params.json of fit-image): {type(e).__name__} {e}")
+        raise InputFileError(
+            f"not a photo fit's parameters (params.json of fit-image): {type(e).__name__} {e}"
+        ) from None
     if identity.shape != (model.num_identities,) or rotation.shape != (3, 3) or translation.shape != (3,):
         raise InputFileError(f"photo fit parameters of the wrong shape: identity {identity.shape}, rotation "
                              f"{rotation.shape}, translation {translation.shape}")  # fmt: skip
@@ -237,7 +242,7 @@ def create_tracked_face(context, model, track: dict, clip_path: str | None = Non
         ages = np.array([float(f.get("age_years", track.get("age_years", 40.0))) for f in frames])
         camera = track["camera"]
     except (KeyError, TypeError, ValueError) as e:
-        raise InputFileError(f"not a track's parameters (params.json of `track`): {type(e).__name__} {e}")
+        raise InputFileError(f"not a track's parameters (params.json of `track`): {type(e).__name__} {e}") from None
     if not len(frames) or identity.shape != (model.num_identities,):
         raise InputFileError(f"a track needs frames and {model.num_identities} identity values")
     from scipy.spatial.transform import Rotation

@@ -110,7 +110,12 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
         if image is None:
             image = photo_fit.load_photo(path)
         lm = fit.report["landmark_rmse_px"]["after"]
-        return params, image, fit.warnings, f"landmarks within {lm:.1f} px, focal {fit.landmark_fit.camera.focal_mm:.0f} mm"
+        return (
+            params,
+            image,
+            fit.warnings,
+            f"landmarks within {lm:.1f} px, focal {fit.landmark_fit.camera.focal_mm:.0f} mm",
+        )
 
 
 def _report_image(params_path) -> str:

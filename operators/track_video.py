@@ -22,7 +22,7 @@ class SDVAE_OT_track_video(bpy.types.Operator):
     filepath: StringProperty(name="Video", subtype="FILE_PATH",
                              description="A video (MP4, MOV, MKV, AVI) or the params.json of a track")  # fmt: skip
     out_dir: StringProperty(name="Track Folder", subtype="DIR_PATH",
-                            description="Where the track is written and resumed (empty: the add-on's cache)")  # fmt: skip
+                            description="Where the track is written and resumed (empty: the cache)")  # fmt: skip
     frames: StringProperty(name="Frames", default="", description="FIRST-LAST video frames, 0-based (empty: all)")
     keyframes: IntProperty(name="Keyframes", default=5, min=1, max=20, description="Frames the identity is fitted on")
     start_frame: IntProperty(name="Start Frame", default=1, description="Scene frame of the first tracked frame")
@@ -95,7 +95,9 @@ class SDVAE_OT_track_video(bpy.types.Operator):
         if self.out_dir:
             out = Path(bpy.path.abspath(self.out_dir))
         else:
-            out = Path(bpy.utils.extension_path_user(dependencies.ADDON_PACKAGE, path="tracks", create=True)) / path.stem
+            out = (
+                Path(bpy.utils.extension_path_user(dependencies.ADDON_PACKAGE, path="tracks", create=True)) / path.stem
+            )
         cfg = TrackConfig(frames=parse_frames(self.frames) if self.frames else None, keyframes=self.keyframes)
         stages = {"landmarks": (0, 50), "frames": (50, 45)}
 

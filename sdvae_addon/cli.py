@@ -489,9 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
         "frames of an animated face (Subsurf 1) with live details and with them off, their ratio, and the "
         "age / shape-key slider latency to the updated mesh (needs bpy). farm: frames/minute exporting 48 frames at "
         "Subdivision 2, one process against openjd run with two workers (needs bpy, openjd; one pass). fit: "
-        "fit-scan on a synthetic 50k-vertex scan, the time of each stage (target 60 s). Medians over --repeat runs.",
+        "fit-scan on a synthetic 50k-vertex scan, the time of each stage (target 60 s). track: video tracking on 60 "
+        "frames of the real clip, seconds per frame by stage (target 0.62 s after the identity fit). Medians over "
+        "--repeat runs.",
     )
-    p.add_argument("name", choices=["facemodel", "synth", "decode", "frame", "farm", "fit"])
+    p.add_argument("name", choices=["facemodel", "synth", "decode", "frame", "farm", "fit", "track"])
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeat", type=int, default=5, help="runs per timing (median reported)")
     p.set_defaults(func=cmd_bench)

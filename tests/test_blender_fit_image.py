@@ -124,8 +124,9 @@ def _track_file(tmp_path, model, video=None) -> tuple:
         e = np.zeros(model.num_expressions)
         e[jaw] = 0.2 * k
         rv = Rotation.from_euler("yx", [-10 + 8 * k, 3], degrees=True).as_rotvec()
-        frames.append({"frame": 100 + k, "time_s": (100 + k) / 24, "face_found": k != 2, "axis_angle_rad": rv.tolist(),
-                       "translation_cm": [2.0 - k, 1.0, -70.0], "expression": e.tolist(), "age_years": 33.0})  # fmt: skip
+        frames.append({"frame": 100 + k, "time_s": (100 + k) / 24, "face_found": k != 2,
+                       "axis_angle_rad": rv.tolist(), "translation_cm": [2.0 - k, 1.0, -70.0], "expression": e.tolist(),
+                       "age_years": 33.0})  # fmt: skip
     camera = {"focal_px": 900.0, "cx_px": 320.0, "cy_px": 180.0, "width": 640, "height": 360}
     track = {"format": "sdvae-track-1", "video": str(video) if video else None, "fps": 24.0, "camera": camera,
              "identity": identity.tolist(), "age_years": 33.0, "expression_names": list(model.expression_names),

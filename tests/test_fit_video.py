@@ -82,7 +82,8 @@ def test_frame_fitter_jacobian_matches_finite_differences(ict_model):
 def test_joint_identity_fits_every_keyframe(ict_model):
     """Two keyframes of one identity at different poses: the joint fit shares one identity and both keyframes'
     landmarks come within 1.3 px (the priors' pull: 0.2 px noise) and no worse than 5 % over each keyframe's own
-    photo fit with its own identity; the fitted 3D landmark layout is within 0.7x the mean face's distance to the truth."""
+    photo fit with its own identity; the fitted 3D landmark layout is within 0.7x the mean face's distance to the
+    truth."""
     m = ict_model
     rng = np.random.default_rng(5)
     identity = rng.normal(0, 1.0, m.num_identities)
@@ -104,9 +105,10 @@ def test_joint_identity_fits_every_keyframe(ict_model):
 
 
 def test_one_euro_reduces_jitter():
-    """0.05 noise at 24 fps: on a still signal the filter cuts the frame-to-frame jitter by 4x (causal; measured 4.4x) and 10x (measured 14.5x)
-    (forwards and backwards); on a 0.5 Hz sine the zero-phase filter's RMS error against the clean signal is
-    below 0.75x the noise's (the causal one lags: no such claim), and a unit step is followed within 4 frames."""
+    """0.05 noise at 24 fps: on a still signal the filter cuts the frame-to-frame jitter by 4x (causal; measured
+    4.4x) and 10x (forwards and backwards; measured 14.5x); on a 0.5 Hz sine the zero-phase filter's RMS error
+    against the clean signal is below 0.75x the noise's (measured 0.66x; the causal one lags, so no such claim),
+    and a unit step is followed within 4 frames."""
     rng = np.random.default_rng(1)
     t = np.arange(240) / 24.0
     still = rng.normal(0, 0.05, (240, 2))

@@ -111,8 +111,12 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--keyframes", type=whole(1), default=5, metavar="N", help="frames the identity is fitted on")
     p.add_argument("--focal-mm", type=float, metavar="F", help="focal length, 36 mm-sensor equivalent (default 50)")
     p.add_argument("--age", type=_age, metavar="YEARS", help="the performer's age for the details (default 40)")
-    p.add_argument("--video-mode", action=argparse.BooleanOptionalAction, default=True,
-                   help="MediaPipe's VIDEO mode (tracking between frames); --no-video-mode detects every frame")
+    p.add_argument(
+        "--video-mode",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="MediaPipe's VIDEO mode (tracking between frames); --no-video-mode detects every frame",
+    )
     p.add_argument("--overlay", action=argparse.BooleanOptionalAction, default=True, help="write overlay.mp4")
     p.add_argument("--mediapipe-model", metavar="FILE", help="face_landmarker.task (default: the installed one)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -37,8 +37,8 @@ from .video_fit import (
     frontal_asymmetry,
     light_score,
     one_euro_zero_phase,
-    single_thread,
     posed_landmarks_px,
+    single_thread,
 )
 
 log = logging.getLogger(__name__)
@@ -417,10 +417,16 @@ def params_dict(result, identity, camera, info, model) -> dict:
         "age_years": identity["age_years"],
         "expression_names": list(model.expression_names),
         "frames": [
-            {"frame": int(f), "time_s": float(t), "face_found": bool(ok), "axis_angle_rad": p[i, :3].tolist(),
-             "translation_cm": p[i, 3:6].tolist(), "expression": p[i, POSE_DIMS:].tolist(),
-             "age_years": identity["age_years"],
-             "landmark_rmse_px": None if not np.isfinite(result["rmse_px"][i]) else float(result["rmse_px"][i])}
+            {
+                "frame": int(f),
+                "time_s": float(t),
+                "face_found": bool(ok),
+                "axis_angle_rad": p[i, :3].tolist(),
+                "translation_cm": p[i, 3:6].tolist(),
+                "expression": p[i, POSE_DIMS:].tolist(),
+                "age_years": identity["age_years"],
+                "landmark_rmse_px": None if not np.isfinite(result["rmse_px"][i]) else float(result["rmse_px"][i]),
+            }
             for i, (f, t, ok) in enumerate(zip(result["frames"], result["times_s"], result["found"], strict=True))
         ],  # fmt: skip
         "convention": "x_cam = R(axis_angle_rad) @ x_model_cm + translation_cm; camera looks along -z, y up; "
