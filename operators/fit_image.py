@@ -10,6 +10,14 @@ from bpy.props import FloatProperty, IntProperty, StringProperty
 from ..sdvae_addon.errors import SdvaeError
 
 
+def object_mode_poll(cls, context) -> bool:
+    """Fit to Photo and Track Video add objects: Object Mode only, and the panel says so."""
+    if context.mode != "OBJECT":
+        cls.poll_message_set("Switch to Object Mode")
+        return False
+    return True
+
+
 class SDVAE_OT_fit_image(bpy.types.Operator):
     bl_idname = "sdvae.fit_image"
     bl_label = "Fit to Photo"
@@ -32,10 +40,7 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if context.mode != "OBJECT":
-            cls.poll_message_set("Switch to Object Mode")
-            return False
-        return True
+        return object_mode_poll(cls, context)
 
     def invoke(self, context, event):
         if not self.filepath and not self.image_name:

@@ -8,6 +8,7 @@ import bpy
 from bpy.props import IntProperty, StringProperty
 
 from ..sdvae_addon.errors import SdvaeError
+from .fit_image import object_mode_poll
 
 
 class SDVAE_OT_track_video(bpy.types.Operator):
@@ -33,10 +34,7 @@ class SDVAE_OT_track_video(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if context.mode != "OBJECT":
-            cls.poll_message_set("Switch to Object Mode")
-            return False
-        return True
+        return object_mode_poll(cls, context)
 
     def invoke(self, context, event):
         if not self.filepath:

@@ -79,26 +79,9 @@ def choose_keyframes(frames: np.ndarray, asymmetry: np.ndarray, light: np.ndarra
     return sorted(int(frames[i]) for i in chosen)
 
 
-class _Torch:
-    """The landmark vertices' bases as float64 tensors (built once per clip)."""
-
-    def __init__(self, model, landmarks_px_list, weights=None):
-        import torch
-
-        lv = np.asarray(model.landmark_vertices, np.int64)
-        self.neutral = torch.from_numpy(model.neutral_cm[lv].astype(np.float64))
-        self.id_basis = torch.from_numpy(model.identity_basis_cm[:, lv].astype(np.float64))
-        self.ex_basis = torch.from_numpy(model.expression_basis_cm[:, lv].astype(np.float64))
-        w = np.ones(68) if weights is None else np.asarray(weights, np.float64)
-        if weights is None:
-            w[:17] = JAW_WEIGHT
-        self.w = w
-
-
-def _targets(landmarks_px: np.ndarray, w: np.ndarray):
-    """A frame's target, weights and scale (image_fit's: the data term in hundredths of the face's spread)."""
-    import torch
-
+def _data_weights(landmarks_px: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """A frame's (68, 2) target (NaN rows zeroed), (68,) weights summing to 1, the scale s² and the usable rows:
+    image_fit's data term, mean of w |proj - target|² / s², s the landmarks' spread / 100."""
     lm = np.asarray(landmarks_px, np.float64)
     if lm.shape != (68, 2):
         raise ShapeError(f"expected (68, 2) landmarks in pixels, got {lm.shape}")
@@ -106,9 +89,15 @@ def _targets(landmarks_px: np.ndarray, w: np.ndarray):
     if ok.sum() < 20:
         raise FitError(f"only {ok.sum()} of 68 landmarks are usable; the fit needs at least 20")
     wk = np.where(ok, w, 0.0)
-    wk = wk / wk.sum()
     spread = float(np.sqrt(((lm[ok] - lm[ok].mean(0)) ** 2).sum(1).mean()))
-    return torch.from_numpy(np.where(ok[:, None], lm, 0.0)), torch.from_numpy(wk), (spread / 100.0) ** 2, ok
+    return np.where(ok[:, None], lm, 0.0), wk / wk.sum(), (spread / 100.0) ** 2, ok
+
+
+def landmark_weights() -> np.ndarray:
+    """(68,) image_fit's default weights: 1, the jaw line JAW_WEIGHT."""
+    w = np.ones(68)
+    w[:17] = JAW_WEIGHT
+    return w
 
 
 def _logit(e: np.ndarray):
@@ -136,8 +125,14 @@ def fit_identity(model, landmarks_px: list[np.ndarray], expressions0: list[np.nd
     try:
         singles = [fit_landmarks_2d(model, lm, camera, expression0=e0, iterations=iterations)
                    for lm, e0 in zip(landmarks_px, expressions0, strict=True)]  # fmt: skip
-        b = _Torch(model, landmarks_px)
-        data = [_targets(lm, b.w) for lm in landmarks_px]
+        lv = np.asarray(model.landmark_vertices, np.int64)
+        neutral = torch.from_numpy(model.neutral_cm[lv].astype(np.float64))
+        id_basis = torch.from_numpy(model.identity_basis_cm[:, lv].astype(np.float64))
+        ex_basis = torch.from_numpy(model.expression_basis_cm[:, lv].astype(np.float64))
+        data = []
+        for lm in landmarks_px:
+            target, wk, s2, ok = _data_weights(lm, landmark_weights())
+            data.append((torch.from_numpy(target), torch.from_numpy(wk), s2, ok))
         ident = torch.from_numpy(np.mean([s.identity for s in singles], 0)).requires_grad_(True)
         rvs = [torch.from_numpy(_axis_angle(s.rotation)).requires_grad_(True) for s in singles]
         trs = [torch.from_numpy(s.translation_cm.copy()).requires_grad_(True) for s in singles]
@@ -149,8 +144,8 @@ def fit_identity(model, landmarks_px: list[np.ndarray], expressions0: list[np.nd
         def points(k):
             from .image_fit import rodrigues
 
-            shape = b.neutral + torch.einsum("i,ikd->kd", ident, b.id_basis)
-            shape = shape + torch.einsum("e,ekd->kd", torch.sigmoid(logits[k]), b.ex_basis)
+            shape = neutral + torch.einsum("i,ikd->kd", ident, id_basis)
+            shape = shape + torch.einsum("e,ekd->kd", torch.sigmoid(logits[k]), ex_basis)
             return shape @ rodrigues(rvs[k]).T + trs[k]
 
         def energy():
@@ -196,9 +191,7 @@ class FrameFitter:
         self.base = model.neutral_cm[lv].astype(np.float64) + np.einsum("i,ikd->kd", ident,
                                                                          model.identity_basis_cm[:, lv])  # fmt: skip
         self.ex_basis = model.expression_basis_cm[:, lv].astype(np.float64)  # (E, 68, 3)
-        w = np.ones(68)
-        w[:17] = JAW_WEIGHT
-        self.w, self.camera, self.iterations = w, camera, int(iterations)
+        self.w, self.camera, self.iterations = landmark_weights(), camera, int(iterations)
         self.num_expressions = int(model.num_expressions)
 
     def _residuals(self, r, t, e, target, sw, e0, eprev, jacobian: bool):
@@ -239,20 +232,11 @@ class FrameFitter:
         from scipy.spatial.transform import Rotation
 
         t0 = time.perf_counter()
-        lm = np.asarray(landmarks_px, np.float64)
-        if lm.shape != (68, 2):
-            raise ShapeError(f"expected (68, 2) landmarks in pixels, got {lm.shape}")
-        ok = np.isfinite(lm).all(1)
-        if ok.sum() < 20:
-            raise FitError(f"only {ok.sum()} of 68 landmarks are usable; the fit needs at least 20")
+        target, w, s2, ok = _data_weights(landmarks_px, self.w)
         init = np.asarray(init, np.float64)
         if init.shape != (POSE_DIMS + self.num_expressions,):
             raise ShapeError(f"expected ({POSE_DIMS + self.num_expressions},) initial parameters, got {init.shape}")
-        w = np.where(ok, self.w, 0.0)
-        w = w / w.sum()
-        spread = float(np.sqrt(((lm[ok] - lm[ok].mean(0)) ** 2).sum(1).mean()))
-        sw = np.sqrt(w) / (spread / 100.0)
-        target = np.where(ok[:, None], lm, 0.0)
+        sw = np.sqrt(w / s2)
         e0 = np.clip(np.asarray(expression0, np.float64), 0.0, 1.0)
         eprev = np.clip(init[POSE_DIMS:], 0.0, 1.0)
         r, t, e = Rotation.from_rotvec(init[:3]).as_matrix(), init[3:6].copy(), eprev.copy()
@@ -286,7 +270,7 @@ class FrameFitter:
             raise FitError("a frame's fit diverged (non-finite parameters)")
         x = (self.base + np.einsum("e,ekd->kd", e, self.ex_basis)) @ r.T + t
         proj = project(x, self.camera)
-        rmse = float(np.sqrt(((proj[ok] - lm[ok]) ** 2).sum(1).mean()))
+        rmse = float(np.sqrt(((proj[ok] - target[ok]) ** 2).sum(1).mean()))
         return FrameFit(params, rmse, time.perf_counter() - t0)
 
 
