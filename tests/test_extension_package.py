@@ -32,6 +32,10 @@ def test_zip_contents(extension_zip):
         "bridge/scan_render.py",  # automatic scan landmarks render inside Blender ...
         "sdvae_addon/fit/mediapipe_to_ict68.json",  # ... and need the committed table
         "operators/fit_scan.py",
+        "operators/fit_image.py",  # Fit to Photo and Track Video, and their core
+        "operators/track_video.py",
+        "bridge/photo_fit.py",
+        "sdvae_addon/fit/video.py",
     ):
         assert required in names, required
     for name in names:

@@ -210,7 +210,8 @@ def test_real_clip_resumes_to_identical_outputs(clip, ict_model, tmp_path):
         track_video(clip, out, cfg, model=ict_model, progress=stop_at("frames", 5))
     assert len(read_records(out / "fits.jsonl")) == 5
     got = track_video(clip, out, cfg, model=ict_model)
-    assert got["resumed"]["fits_resumed_at"] == 155
+    assert got["resumed"]["fits_resumed_at"] == 155 and got["resumed"]["fits_reused"] == 5
+    assert got["resumed"]["landmarks_reused"] == 8
     a, b = json.loads((tmp_path / "ref" / "params.json").read_text()), json.loads((out / "params.json").read_text())
     assert a == b
     with pytest.raises(InputFileError, match="other inputs or options"):

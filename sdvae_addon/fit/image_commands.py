@@ -52,6 +52,17 @@ class EtaPrinter:
               f"ETA {rate * (total - done):.0f} s   ", end=end, file=self.stream, flush=True)  # fmt: skip
 
 
+def _ranges(frames: list[int]) -> str:
+    """[115, 164, 165, 166] -> '115, 164-166'."""
+    out, start = [], None
+    for i, f in enumerate(frames):
+        start = f if start is None else start
+        if i + 1 == len(frames) or frames[i + 1] != f + 1:
+            out.append(str(f) if f == start else f"{start}-{f}")
+            start = None
+    return ", ".join(out)
+
+
 def cmd_track(args) -> int:
     from .video import TrackConfig, parse_frames, track_video
 
@@ -65,8 +76,8 @@ def cmd_track(args) -> int:
           f"{lm['median']:.2f} px (p90 {lm['p90']:.2f}); {r['seconds_per_frame_after_identity']:.3f} s a frame "
           f"after the identity fit (target {r['target_s_per_frame']} s)", file=sys.stderr)  # fmt: skip
     if missing:
-        print(f"warning: no face on {len(missing)} frames ({missing[0]}-{missing[-1]}): interpolated",
-              file=sys.stderr)  # fmt: skip
+        print(f"warning: no face on {len(missing)} frames ({_ranges(missing)}): interpolated between faces, held "
+              "before the first and after the last", file=sys.stderr)  # fmt: skip
     print(json.dumps(r, indent=1) if args.json else f"wrote {args.out}")
     return 0
 

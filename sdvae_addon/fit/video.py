@@ -228,6 +228,7 @@ def _landmark_stage(info, first, last, config, paths, names, progress, stats) ->
     from .image import PhotoLandmarker, expression_from_blendshapes
 
     records = read_records(paths["landmarks"])
+    stats["landmarks_reused"] = len(records)  # from a previous, interrupted run
     if records and records[-1]["frame"] >= last:
         return records
     start = records[-1]["frame"] + 1 if records else first
@@ -300,6 +301,7 @@ def _identity_stage(model, camera, records, config, paths, key) -> dict:
 
 def _fit_stage(model, camera, records, identity, config, paths, progress, stats) -> list[dict]:
     fits = read_records(paths["fits"])
+    stats["fits_reused"] = len(fits)
     done = {f["frame"] for f in fits}
     todo = [r for r in records if r["frame"] not in done]
     if not todo:
@@ -463,7 +465,7 @@ def make_report(info, first, last, records, fits, identity, result, stats, total
         "target_s_per_frame": TARGET_S_PER_FRAME, "within_target": per_frame <= TARGET_S_PER_FRAME,
         "time_s": {"identity_fit": identity["seconds"], **{k: v for k, v in stats.items() if k.endswith("_s")},
                    "this_run_total": total_s},
-        "resumed": {k: v for k, v in stats.items() if k.endswith("resumed_at")},
+        "resumed": {k: v for k, v in stats.items() if k.endswith(("resumed_at", "reused"))},
     }  # fmt: skip
 
 
@@ -472,7 +474,8 @@ def make_report(info, first, last, records, fits, identity, result, stats, total
 
 def write_overlay(path: Path, info, first, last, model, identity, result, camera, records) -> None:
     """overlay.mp4: each frame with the tracked face (the `face` part, flat shaded, back faces culled) blended
-    over it, the detected landmarks in green and the fitted ones in red; frames without a face say so."""
+    over it, the detected landmarks in green and the fitted ones in red; frames without a face say so (between
+    two faces the interpolated face is drawn, before the first or after the last none)."""
     import cv2
     from scipy.spatial.transform import Rotation
 
@@ -483,12 +486,21 @@ def write_overlay(path: Path, info, first, last, model, identity, result, camera
     tri = tri[(tri >= a).all(1) & (tri <= b).all(1)]
     ident = np.asarray(identity["identity"], np.float32)
     lv = np.asarray(model.landmark_vertices)
+    faced = np.flatnonzero(result["found"])
+    inside = np.zeros(len(result["found"]), bool)  # frames between the first and the last face: interpolated
+    inside[faced[0] : faced[-1] + 1] = True
     with atomic_path(path) as tmp:
         writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), info.fps, (info.width, info.height))
         if not writer.isOpened():
             raise MissingDependencyError("OpenCV cannot write MP4 (mp4v) here: run with --no-overlay")
         try:
             for i, (frame, rgb) in enumerate(iter_frames(info.path, first, last)):
+                if not inside[i]:  # before the first face or after the last: the held pose is not drawn
+                    img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+                    cv2.putText(img, f"frame {frame}: no face", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                                (0, 200, 255), 1)  # fmt: skip
+                    writer.write(img)
+                    continue
                 p = result["params"][i]
                 v = np.asarray(model.vertices(ident, p[POSE_DIMS:].astype(np.float32)), np.float64)
                 cam = v @ Rotation.from_rotvec(p[:3]).as_matrix().T + p[3:6]
