@@ -191,3 +191,26 @@ def test_sidebar_offers_fit_image_and_track_video(clean_scene):
     bpy.types.VIEW3D_PT_sdvae_face.draw(type("P", (), {"layout": _Recorder(log)})(), bpy.context)
     ops = [c[1][0] for c in log if c[0] == "operator"]
     assert "sdvae.fit_image" in ops and "sdvae.track_video" in ops
+
+
+def test_track_video_tracks_a_clip_in_blender(clean_scene, addon, ict_model, tmp_path):
+    """The operator's own track (MediaPipe and the fits in Blender's process) of frames 150-153 of the real clip:
+    the face keyed on scene frames 1-4, the clip as background, the track folder holding params.json."""
+    pytest.importorskip("mediapipe")
+    if not CLIP.is_file():
+        pytest.skip(f"{CLIP} not available")
+    out = tmp_path / "track"
+    r = bpy.ops.sdvae.track_video(filepath=str(CLIP), frames="150-153", keyframes=1, out_dir=str(out))
+    assert r == {"FINISHED"}
+    ob, scene = bpy.context.active_object, bpy.context.scene
+    assert (scene.frame_start, scene.frame_end) == (1, 4)
+    track = json.loads((out / "params.json").read_text())
+    assert [f["frame"] for f in track["frames"]] == [150, 151, 152, 153] and all(
+        f["face_found"] for f in track["frames"]
+    )
+    curves = {(fc.data_path, fc.array_index): fc for fc in addon.bridge.rig.fcurves_of(ob.data.shape_keys)}
+    jaw = curves[('key_blocks["jawOpen"].value', 0)]
+    want = [f["expression"][ict_model.expression_names.index("jawOpen")] for f in track["frames"]]
+    np.testing.assert_allclose([k.co[1] for k in jaw.keyframe_points], want, atol=1e-6)
+    bg = scene.camera.data.background_images[0]
+    assert bg.source == "MOVIE_CLIP" and bg.clip.frame_start == 1 - 150

@@ -216,3 +216,14 @@ def test_real_clip_resumes_to_identical_outputs(clip, ict_model, tmp_path):
     assert a == b
     with pytest.raises(InputFileError, match="other inputs or options"):
         track_video(clip, out, TrackConfig(frames=(150, 158), keyframes=2, video_mode=False), model=ict_model)
+
+
+def test_track_command_reports_bad_input(tmp_path, capsys):
+    from sdvae_addon.cli import main
+    from sdvae_addon.fit.image_commands import _ranges
+
+    assert main(["track", str(tmp_path / "none.mp4"), "--out", str(tmp_path / "o")]) == 2
+    assert "video not found" in capsys.readouterr().err
+    assert main(["track", str(tmp_path / "none.mp4"), "--out", str(tmp_path / "o"), "--frames", "9-3"]) == 2
+    assert "FIRST <= LAST" in capsys.readouterr().err
+    assert _ranges([115, 164, 165, 166, 200]) == "115, 164-166, 200"
