@@ -345,6 +345,8 @@ def track_video(video: str | os.PathLike, out_dir: str | os.PathLike, config: Tr
     t_start = time.perf_counter()
     info = probe_video(video)
     first, last = config.frames if config.frames is not None else (0, info.frame_count - 1)
+    if not 0 <= first <= last:
+        raise ShapeError(f"frames {first}-{last}: need 0 <= first <= last")
     if last >= info.frame_count:
         raise ShapeError(f"frames {first}-{last}: {info.path} has frames 0-{info.frame_count - 1}")
     out = Path(out_dir)
