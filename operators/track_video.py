@@ -9,6 +9,7 @@ from bpy.props import IntProperty, StringProperty
 
 from ..sdvae_addon.errors import SdvaeError
 from .fit_image import object_mode_poll
+from .fit_scan import SDVAE_OT_fit_scan
 
 
 class SDVAE_OT_track_video(bpy.types.Operator):
@@ -36,42 +37,87 @@ class SDVAE_OT_track_video(bpy.types.Operator):
     def poll(cls, context):
         return object_mode_poll(cls, context)
 
-    def invoke(self, context, event):
+    def invoke(self, context, event):  # from the panel: a video is tracked while Blender stays responsive (Esc)
+        from ..bridge.scan_fit import FitJob
+
         if not self.filepath:
             self.start_frame = context.scene.frame_start
             context.window_manager.fileselect_add(self)
             return {"RUNNING_MODAL"}
-        return self.execute(context)
+        try:
+            run = self._prepare(context)
+        except SdvaeError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        if not callable(run):  # a params.json: nothing to wait for
+            return self._finish(context, *run)
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._job = FitJob(run).start()
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.modal_handler_add(self)
+        self._status(context, "Tracking: starting (Esc cancels)")
+        return {"RUNNING_MODAL"}
 
-    def execute(self, context):
-        from ..bridge import photo_fit
+    # Fit to Scan's modal loop (timer, progress, Esc) drives this job too
+    modal = SDVAE_OT_fit_scan.modal
+    _stop = SDVAE_OT_fit_scan._stop
+    _status = SDVAE_OT_fit_scan._status
 
+    def execute(self, context):  # blocking: scripts, background mode, redo
         wm = context.window_manager
         wm.progress_begin(0, 100)
         try:
-            track, video, summary = self._track(context, wm)
-            face, cam, (first, last) = photo_fit.create_tracked_face(
-                context, self._model, track, video, start_frame=self.start_frame,
-                checkpoint=self.checkpoint or "default", seed=self.seed, level=self.subdivision_level,
-                name=f"{bpy.path.display_name_from_filepath(video or self.filepath)} SDVAE",
-            )  # fmt: skip
+            run = self._prepare(context)
+            result = run(progress=lambda stage, f: wm.progress_update(int(100 * f))) if callable(run) else run
+            return self._finish(context, *result)
         except SdvaeError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         finally:
             wm.progress_end()
+
+    def finish_job(self, context, job) -> set[str]:
+        """The worker's outcome: a face, or nothing added and the reason reported (cancelled: a warning)."""
+        from ..sdvae_addon.errors import FitCancelled
+
+        if isinstance(job.error, FitCancelled):
+            self.report({"WARNING"}, str(job.error))
+            return {"CANCELLED"}
+        if isinstance(job.error, SdvaeError):
+            self.report({"ERROR"}, str(job.error))
+            return {"CANCELLED"}
+        if job.error is not None:
+            raise job.error
+        try:
+            return self._finish(context, *job.result)
+        except SdvaeError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+
+    def _finish(self, context, track, video, summary) -> set[str]:
+        """Main thread: the keyframed face and its camera from a track's params."""
+        from ..bridge import photo_fit
+
+        face, cam, (first, last) = photo_fit.create_tracked_face(
+            context, self._model, track, video, start_frame=self.start_frame,
+            checkpoint=self.checkpoint or "default", seed=self.seed, level=self.subdivision_level,
+            name=f"{bpy.path.display_name_from_filepath(video or self.filepath)} SDVAE",
+        )  # fmt: skip
         self.report({"INFO"}, f"{face.name}: frames {first}-{last} keyframed, camera {cam.name}; {summary}")
         return {"FINISHED"}
 
-    def _track(self, context, wm):
-        """(the track's params, the video to show or None, a summary); writes only into the track folder."""
+    def _prepare(self, context):
+        """Main thread: a params.json's (track, video or None, summary), or for a video a callable
+        (progress=(stage, fraction), cancel=() -> bool) that tracks it (any thread; writes only into the track
+        folder) and returns the same."""
         import json
         from pathlib import Path
 
         from ..bridge import assets, dependencies
-        from ..sdvae_addon.errors import InputFileError, MissingDependencyError
+        from ..sdvae_addon.errors import FitCancelled, InputFileError, MissingDependencyError
 
-        self._model = assets.face_model(context)
+        self._model = model = assets.face_model(context)
         if not self.filepath:
             raise InputFileError("Track Video: choose a video or a track's params.json")
         path = Path(bpy.path.abspath(self.filepath))
@@ -81,7 +127,7 @@ class SDVAE_OT_track_video(bpy.types.Operator):
             except (OSError, ValueError) as e:
                 raise InputFileError(f"{path}: not a readable params.json ({e})") from None
             if not isinstance(track, dict):
-                raise InputFileError(f"{path}: not a track's params.json (expected an object with frames)")
+                raise InputFileError(f"{path}: not a track's parameters (expected an object with frames)")
             video = track.get("video")
             video = video if isinstance(video, str) and Path(video).is_file() else None
             return track, video, f"imported {path.name}"
@@ -97,14 +143,21 @@ class SDVAE_OT_track_video(bpy.types.Operator):
                 Path(bpy.utils.extension_path_user(dependencies.ADDON_PACKAGE, path="tracks", create=True)) / path.stem
             )
         cfg = TrackConfig(frames=parse_frames(self.frames) if self.frames else None, keyframes=self.keyframes)
-        stages = {"landmarks": (0, 50), "frames": (50, 45)}
+        stages = {"landmarks": (0.0, 0.5), "frames": (0.5, 0.45)}
 
-        def progress(stage, done, total):
-            a, span = stages.get(stage, (95, 5))
-            wm.progress_update(a + int(span * done / max(total, 1)))
+        def run(progress=None, cancel=None):
+            def step(stage, done, total):
+                if cancel is not None and cancel():
+                    raise FitCancelled(f"Track Video cancelled: nothing was added; {out} keeps the frames done, "
+                                       "track again to continue")  # fmt: skip
+                if progress is not None:
+                    a, span = stages.get(stage, (0.95, 0.05))
+                    progress(stage, a + span * done / max(total, 1))
 
-        report = track_video(path, out, cfg, model=self._model, progress=progress)
-        track = json.loads((out / "params.json").read_text())
-        lm = report["landmark_rmse_px"]["median"]
-        gaps = len(report["frames_without_face"])
-        return track, str(path), f"landmarks median {lm:.1f} px, {gaps} frames without a face interpolated, in {out}"
+            report = track_video(path, out, cfg, model=model, progress=step)
+            track = json.loads((out / "params.json").read_text())
+            lm = report["landmark_rmse_px"]["median"]
+            gaps = len(report["frames_without_face"])
+            return track, str(path), f"landmarks median {lm:.1f} px, {gaps} frames without a face, in {out}"
+
+        return run

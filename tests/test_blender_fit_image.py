@@ -214,3 +214,31 @@ def test_track_video_tracks_a_clip_in_blender(clean_scene, addon, ict_model, tmp
     np.testing.assert_allclose([k.co[1] for k in jaw.keyframe_points], want, atol=1e-6)
     bg = scene.camera.data.background_images[0]
     assert bg.source == "MOVIE_CLIP" and bg.clip.frame_start == 1 - 150
+
+
+def test_track_video_job_cancelled_adds_nothing_and_keeps_the_frames(clean_scene, addon, ict_model, tmp_path):
+    """The UI path: the track runs in Fit to Scan's worker job; Esc (cancel) after the first frame adds nothing,
+    reports a warning, and leaves the frames done in the track folder for the next run."""
+    import importlib
+    import types
+
+    pytest.importorskip("mediapipe")
+    if not CLIP.is_file():
+        pytest.skip(f"{CLIP} not available")
+    out = tmp_path / "track"
+    op_cls = addon.operators.track_video.SDVAE_OT_track_video
+    op = types.SimpleNamespace(filepath=str(CLIP), frames="150-153", keyframes=1, out_dir=str(out), reports=[])
+    op.report = lambda kind, text: op.reports.append((kind, text))
+    run = op_cls._prepare(op, bpy.context)
+    job = importlib.import_module(addon.__name__ + ".bridge.scan_fit").FitJob(run)
+    calls = []
+    job._progress = lambda stage, f: (calls.append(f), job.cancel())  # cancelled once the first frame is done
+    before = _state()
+    job.start().wait(60)
+    assert job.done and type(job.error).__name__ == "FitCancelled"
+    assert op_cls.finish_job(op, bpy.context, job) == {"CANCELLED"}
+    assert op.reports[0][0] == {"WARNING"} and "keeps the frames done" in op.reports[0][1]
+    assert _state() == before
+    assert calls == [pytest.approx(0.5 / 4)]  # one report reached the job; the next raised FitCancelled
+    lines = (out / "landmarks.jsonl").read_text().splitlines()
+    assert [json.loads(x)["frame"] for x in lines] == [150, 151]  # it stops at the next report: after 151
