@@ -12,7 +12,7 @@ from conftest import SHARED
 from scipy.spatial.transform import Rotation
 
 from sdvae_addon.errors import InputFileError
-from sdvae_addon.fit.image_fit import Camera
+from sdvae_addon.fit.image_fit import Camera, project
 from sdvae_addon.fit.video import append_record, check_constant_rate, probe_video, read_records
 from sdvae_addon.fit.video_fit import (
     POSE_DIMS,
@@ -214,6 +214,7 @@ def test_real_clip_resumes_to_identical_outputs(clip, ict_model, tmp_path):
     assert got["resumed"]["landmarks_reused"] == 8
     a, b = json.loads((tmp_path / "ref" / "params.json").read_text()), json.loads((out / "params.json").read_text())
     assert a == b
+    assert all(np.shape(f["sh"]) == (9, 3) for f in a["frames"])  # each frame's SH light
     with pytest.raises(InputFileError, match="other inputs or options"):
         track_video(clip, out, TrackConfig(frames=(150, 158), keyframes=2, video_mode=False), model=ict_model)
 
@@ -227,3 +228,43 @@ def test_track_command_reports_bad_input(tmp_path, capsys):
     assert main(["track", str(tmp_path / "none.mp4"), "--out", str(tmp_path / "o"), "--frames", "9-3"]) == 2
     assert "FIRST <= LAST" in capsys.readouterr().err
     assert _ranges([115, 164, 165, 166, 200]) == "115, 164-166, 200"
+
+
+def test_frame_light_recovers_a_known_sh_light(ict_model):
+    """The posed face painted (far to near, per triangle) with the shading of a known SH light: the per-frame SH
+    estimate reproduces that shading on the visible skin within 8 % RMS (flat triangles, 8 bits, silhouettes);
+    frames without light are bridged."""
+    import cv2
+
+    from sdvae_addon.fit.image_light import shade, vertex_normals
+    from sdvae_addon.fit.photo import face_vertices
+    from sdvae_addon.fit.video_overlay import bridge_light, frame_light
+
+    m = ict_model
+    camera = Camera.for_picture(640, 480)
+    p = _params(m, 20, 5, 55, {"jawOpen": 0.2})
+    v = np.asarray(m.vertices(None, p[POSE_DIMS:].astype(np.float32)), np.float64)
+    cam = v @ Rotation.from_rotvec(p[:3]).as_matrix().T + p[3:6]
+    a, b = m.parts["face"]
+    tri = m.topology.triangles()
+    tri = tri[(tri >= a).all(1) & (tri <= b).all(1)]
+    sh_true = np.zeros((9, 3))
+    sh_true[0] = [1.2, 1.0, 0.9]
+    sh_true[1:4] = [[0.2, 0.2, 0.2], [0.3, 0.25, 0.2], [0.4, 0.4, 0.35]]
+    n = vertex_normals(cam, tri)
+    t = cam[tri]
+    fn = n[tri].mean(1)
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    lin = np.clip(shade(fn, sh_true) * 0.35, 0, 1)
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+    img = np.zeros((480, 640, 3), np.uint8)
+    px = np.round(project(cam, camera) * 4).astype(np.int32)
+    for j in np.argsort(t.mean(1)[:, 2]):
+        cv2.fillConvexPoly(img, px[tri[j]], tuple(int(c) for c in np.round(srgb[j] * 255)), shift=2)
+    sh = frame_light(cam, n, img, camera, face_vertices(m))
+    vis = face_vertices(m)
+    vis = vis[(n[vis] * -cam[vis]).sum(1) > 0.3 * np.linalg.norm(cam[vis], axis=1)]
+    want, got = shade(n[vis], sh_true) * 0.35, shade(n[vis], sh)
+    assert np.sqrt(((got - want) ** 2).mean()) < 0.08 * np.sqrt((want**2).mean())  # measured 6.1 %
+    bridged = bridge_light(np.array([True, False, True]), [np.zeros((9, 3)), None, np.ones((9, 3))])
+    np.testing.assert_allclose(bridged[1], 0.5)

@@ -38,7 +38,7 @@ def run(repeat: int = 1) -> dict:
     first = reports[0]
     per = {k: float(np.median([r["seconds_per_frame_median"][k] for r in reports])) if k != "landmarks" else v
            for k, v in first["seconds_per_frame_median"].items()}  # fmt: skip
-    after = per["read"] + per["landmarks"] + per["fit"]
+    after = per["read"] + per["landmarks"] + per["fit"] + per["light"]
     return {
         "video": str(clip), "frames": list(FRAMES), "frames_with_face": first["frames_with_face"],
         **{f"{k}_s_per_frame": round(v, 4) for k, v in per.items()},

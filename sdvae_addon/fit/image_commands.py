@@ -68,7 +68,7 @@ def cmd_track(args) -> int:
 
     cfg = TrackConfig(frames=parse_frames(args.frames) if args.frames else None, keyframes=args.keyframes,
                       focal_mm=args.focal_mm, age_years=args.age, video_mode=args.video_mode,
-                      overlay=args.overlay, mediapipe_model=args.mediapipe_model)  # fmt: skip
+                      overlay=args.overlay, light=args.light, mediapipe_model=args.mediapipe_model)  # fmt: skip
     r = track_video(args.video, args.out, cfg, progress=EtaPrinter())
     lm = r["landmark_rmse_px"]
     missing = r["frames_without_face"]
@@ -129,6 +129,8 @@ def add_parsers(sub, whole) -> None:
         help="MediaPipe's VIDEO mode (tracking between frames); --no-video-mode detects every frame",
     )
     p.add_argument("--overlay", action=argparse.BooleanOptionalAction, default=True, help="write overlay.mp4")
+    p.add_argument("--light", action=argparse.BooleanOptionalAction, default=True,
+                   help="each frame's 2nd-order SH light (params.json `sh`)")  # fmt: skip
     p.add_argument("--mediapipe-model", metavar="FILE", help="face_landmarker.task (default: the installed one)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_track)

@@ -4,10 +4,11 @@ Stages, each resumable: (1) landmarks: frames read in order with OpenCV, MediaPi
 per frame (one landmarker for the clip, VIDEO mode), appended to landmarks.jsonl; (2) identity: keyframes chosen
 (near-frontal, well lit, spread out) and one identity fitted jointly on them, identity.json; (3) frames: pose and
 expression per frame with the identity fixed, each frame started from the last, appended to fits.jsonl; then
-(4) the One-Euro filter over the parameters, frames without a face bridged, and params.json, overlay.mp4 and
-report.json written (atomically). A record line is written whole with one append; a line cut by a kill is
-dropped on the next run, which continues after the last whole record. track.json holds the inputs' hash: a
-rerun with another video or other options in the same folder is refused.
+(4) the One-Euro filter over the parameters, frames without a face bridged; (5) one more pass over the frames
+for each frame's SH light and overlay.mp4 (`video_overlay.py`); params.json and report.json written
+atomically. A record line is written whole with one append; a line cut by a kill is dropped on the next run,
+which continues after the last whole record. track.json holds the inputs' hash: a rerun with another video or
+other options in the same folder is refused.
 
 Frame numbers are OpenCV's (0-based, in decoding order); times are seconds from the clip's first frame.
 """
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputFileError, LandmarkError, MissingDependencyError, ShapeError
-from ..paths import atomic_path, atomic_write_text, sha256_file
+from ..paths import atomic_write_text, sha256_file
 from .image_fit import Camera
 from .video_fit import (
     FRAME_ITERATIONS,
@@ -64,11 +65,13 @@ class TrackConfig:
     min_cutoff_hz: float = 1.5  # One-Euro filter (run forwards and backwards)
     beta: float = 0.5
     overlay: bool = True
+    light: bool = True  # per-frame SH light (in the pass that writes the overlay)
     mediapipe_model: str | None = None
 
     def inputs(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("overlay")
+        d.pop("light")  # both only change the last pass, which every run redoes
         d.pop("mediapipe_model")  # where it lies does not matter; its bytes are hashed by the caller
         return d
 
@@ -374,12 +377,16 @@ def track_video(video: str | os.PathLike, out_dir: str | os.PathLike, config: Tr
     fits = _fit_stage(model, camera, records, identity, config, paths, progress, stats)
     t0 = time.perf_counter()
     result = smooth_and_bridge(model, camera, records, fits, identity, config)
-    atomic_write_text(paths["params"], json.dumps(params_dict(result, identity, camera, info, model), indent=1))
     stats["smooth_s"] = time.perf_counter() - t0
-    if config.overlay:
+    if config.light or config.overlay:
+        from .video_overlay import frames_pass
+
         t0 = time.perf_counter()
-        write_overlay(paths["overlay"], info, first, last, model, identity, result, camera, records)
-        stats["overlay_stage_s"] = time.perf_counter() - t0
+        sh, light_s = frames_pass(info, first, last, model, identity, result, camera, records,
+                                  paths["overlay"] if config.overlay else None, config.light)  # fmt: skip
+        result["sh"], stats["light_per_frame"] = sh, _median(light_s)
+        stats["light_overlay_stage_s"] = time.perf_counter() - t0
+    atomic_write_text(paths["params"], json.dumps(params_dict(result, identity, camera, info, model), indent=1))
     report = make_report(info, first, last, records, fits, identity, result, stats, time.perf_counter() - t_start)
     atomic_write_text(paths["report"], json.dumps(report, indent=1))
     return report
@@ -430,11 +437,13 @@ def params_dict(result, identity, camera, info, model) -> dict:
                 "expression": p[i, POSE_DIMS:].tolist(),
                 "age_years": identity["age_years"],
                 "landmark_rmse_px": None if not np.isfinite(result["rmse_px"][i]) else float(result["rmse_px"][i]),
+                "sh": None if result.get("sh") is None else result["sh"][i].tolist(),
             }
             for i, (f, t, ok) in enumerate(zip(result["frames"], result["times_s"], result["found"], strict=True))
         ],  # fmt: skip
         "convention": "x_cam = R(axis_angle_rad) @ x_model_cm + translation_cm; camera looks along -z, y up; "
-        "u = cx + f x / -z, v = cy - f y / -z (pixels, y down); frames without a face are interpolated",
+        "u = cx + f x / -z, v = cy - f y / -z (pixels, y down); frames without a face are interpolated; sh: "
+        "(9, 3) 2nd-order SH light (DECA add_SHlight order, camera-space normals, linear RGB, albedo 1)",
     }
 
 
@@ -451,10 +460,11 @@ def make_report(info, first, last, records, fits, identity, result, stats, total
         "read": _median(r["seconds"]["read"] for r in records),
         "landmarks": _median(r["seconds"]["landmarks"] for r in records),
         "fit": _median(f.get("seconds") for f in fits),
+        "light": stats.get("light_per_frame"),
     }
     per_frame = sum(v for v in per.values() if v is not None)
     n = last - first + 1
-    overlay = stats.get("overlay_stage_s")
+    overlay = stats.get("light_overlay_stage_s")
     return {
         "video": info.path, "frames": [first, last], "fps": info.fps, "size_px": [info.width, info.height],
         "frames_tracked": n, "frames_with_face": int(found.sum()),
@@ -462,76 +472,10 @@ def make_report(info, first, last, records, fits, identity, result, stats, total
         "keyframes": identity["keyframes"], "keyframe_rmse_px": identity["keyframe_rmse_px"],
         "landmark_rmse_px": {"median": _median(rm), "p90": float(np.percentile(rm, 90)) if len(rm) else None,
                              "max": float(rm.max()) if len(rm) else None, "median_unsmoothed": _median(raw_rmse)},
-        "seconds_per_frame_median": dict(per, overlay=None if overlay is None else overlay / n),
+        "seconds_per_frame_median": dict(per, light_and_overlay_pass=None if overlay is None else overlay / n),
         "seconds_per_frame_after_identity": per_frame,
         "target_s_per_frame": TARGET_S_PER_FRAME, "within_target": per_frame <= TARGET_S_PER_FRAME,
         "time_s": {"identity_fit": identity["seconds"], **{k: v for k, v in stats.items() if k.endswith("_s")},
                    "this_run_total": total_s},
         "resumed": {k: v for k, v in stats.items() if k.endswith(("resumed_at", "reused"))},
     }  # fmt: skip
-
-
-# --- the overlay video --------------------------------------------------------------------------------------------
-
-
-def write_overlay(path: Path, info, first, last, model, identity, result, camera, records) -> None:
-    """overlay.mp4: each frame with the tracked face (the `face` part, flat shaded, back faces culled) blended
-    over it, the detected landmarks in green and the fitted ones in red; frames without a face say so (between
-    two faces the interpolated face is drawn, before the first or after the last none)."""
-    import cv2
-    from scipy.spatial.transform import Rotation
-
-    from .image_fit import project
-
-    a, b = model.parts["face"]
-    tri = model.topology.triangles()
-    tri = tri[(tri >= a).all(1) & (tri <= b).all(1)]
-    ident = np.asarray(identity["identity"], np.float32)
-    lv = np.asarray(model.landmark_vertices)
-    faced = np.flatnonzero(result["found"])
-    inside = np.zeros(len(result["found"]), bool)  # frames between the first and the last face: interpolated
-    inside[faced[0] : faced[-1] + 1] = True
-    with atomic_path(path) as tmp:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), info.fps, (info.width, info.height))
-        if not writer.isOpened():
-            raise MissingDependencyError("OpenCV cannot write MP4 (mp4v) here: run with --no-overlay")
-        try:
-            for i, (frame, rgb) in enumerate(iter_frames(info.path, first, last)):
-                if not inside[i]:  # before the first face or after the last: the held pose is not drawn
-                    img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-                    cv2.putText(img, f"frame {frame}: no face", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                                (0, 200, 255), 1)  # fmt: skip
-                    writer.write(img)
-                    continue
-                p = result["params"][i]
-                v = np.asarray(model.vertices(ident, p[POSE_DIMS:].astype(np.float32)), np.float64)
-                cam = v @ Rotation.from_rotvec(p[:3]).as_matrix().T + p[3:6]
-                px = project(cam, camera)
-                img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-                layer = img.copy()
-                t = cam[tri]
-                n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-                centre = t.mean(1)
-                facing = (n * -centre).sum(1) > 0  # towards the camera at the origin
-                lum = np.clip((n[facing] * -centre[facing]).sum(1) / (np.linalg.norm(n[facing], axis=1) *
-                              np.linalg.norm(centre[facing], axis=1) + 1e-12), 0, 1)  # fmt: skip
-                keep = tri[facing]
-                order = np.argsort(cam[keep].mean(1)[:, 2])  # farthest first
-                pts = np.round(px[keep] * 4).astype(np.int32)  # 2 bits of sub-pixel precision
-                for j in order:
-                    g = int(60 + 170 * lum[j])
-                    cv2.fillConvexPoly(layer, pts[j], (g, g, g), lineType=cv2.LINE_8, shift=2)
-                img = cv2.addWeighted(img, 0.45, layer, 0.55, 0)
-                rec = records[i]
-                if rec["found"]:
-                    for x, y in np.array(rec["landmarks_px"]):
-                        cv2.circle(img, (int(x), int(y)), 1, (0, 255, 0), -1)
-                    for x, y in px[lv]:
-                        cv2.circle(img, (int(x), int(y)), 1, (0, 0, 255), -1)
-                else:
-                    cv2.putText(img, "no face: interpolated", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 200, 255), 1)
-                cv2.putText(img, f"frame {frame}", (8, info.height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                            (255, 255, 255), 1)  # fmt: skip
-                writer.write(img)
-        finally:
-            writer.release()
