@@ -76,6 +76,22 @@ class FitJob:
         self._thread.join(timeout)
 
 
+def report_job_failure(op, job, cancelled: str | None = None) -> bool:
+    """Report a finished FitJob's failure on operator `op`: cancelled as a warning (`cancelled`, else the error's
+    own message), a project error as an error; True when it failed. Any other error is a bug and is raised."""
+    from ..sdvae_addon.errors import FitCancelled, SdvaeError
+
+    if isinstance(job.error, FitCancelled):
+        op.report({"WARNING"}, cancelled or str(job.error))
+        return True
+    if isinstance(job.error, SdvaeError):
+        op.report({"ERROR"}, str(job.error))
+        return True
+    if job.error is not None:
+        raise job.error
+    return False
+
+
 def remove_face(ob, materials_before: set[str] | None = None) -> None:
     """Remove a face object and the data made for it (mesh, detail and source images, texture, and the preview
     materials that did not exist before, when `materials_before` names those that did)."""

@@ -161,16 +161,10 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
 
     def finish_job(self, context, job) -> set[str]:
         """The worker's outcome: a face, or nothing added and the reason reported (cancelled: a warning)."""
-        from ..sdvae_addon.errors import FitCancelled
+        from ..bridge.scan_fit import report_job_failure
 
-        if isinstance(job.error, FitCancelled):
-            self.report({"WARNING"}, "Fit to Scan cancelled: nothing was added")
+        if report_job_failure(self, job, "Fit to Scan cancelled: nothing was added"):
             return {"CANCELLED"}
-        if isinstance(job.error, SdvaeError):
-            self.report({"ERROR"}, str(job.error))
-            return {"CANCELLED"}
-        if job.error is not None:
-            raise job.error
         try:
             self._scan.name  # noqa: B018 - raises ReferenceError when the scan was deleted while the fit ran
         except ReferenceError:

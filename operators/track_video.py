@@ -79,16 +79,10 @@ class SDVAE_OT_track_video(bpy.types.Operator):
 
     def finish_job(self, context, job) -> set[str]:
         """The worker's outcome: a face, or nothing added and the reason reported (cancelled: a warning)."""
-        from ..sdvae_addon.errors import FitCancelled
+        from ..bridge.scan_fit import report_job_failure
 
-        if isinstance(job.error, FitCancelled):
-            self.report({"WARNING"}, str(job.error))
+        if report_job_failure(self, job):
             return {"CANCELLED"}
-        if isinstance(job.error, SdvaeError):
-            self.report({"ERROR"}, str(job.error))
-            return {"CANCELLED"}
-        if job.error is not None:
-            raise job.error
         try:
             return self._finish(context, *job.result)
         except SdvaeError as e:
