@@ -268,3 +268,22 @@ def test_frame_light_recovers_a_known_sh_light(ict_model):
     assert np.sqrt(((got - want) ** 2).mean()) < 0.08 * np.sqrt((want**2).mean())  # measured 6.1 %
     bridged = bridge_light(np.array([True, False, True]), [np.zeros((9, 3)), None, np.ones((9, 3))])
     np.testing.assert_allclose(bridged[1], 0.5)
+
+
+def test_progress_prints_rate_and_eta():
+    """Into a log (not a terminal): a line at the first frame, then every 5 s, and at the end; the rate is measured
+    over the frames after the first report (here 1 s a frame, so 6 of 20 frames done leaves an ETA of 14 s)."""
+    import io
+
+    from sdvae_addon.fit.image_commands import EtaPrinter
+
+    out = io.StringIO()
+    p = EtaPrinter(out)
+    clock = iter(range(100))
+    p._time = lambda: float(next(clock))
+    for done in range(1, 21):
+        p("frames", done, 20)
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("frames 1/20 (5 %)")
+    assert "frames 6/20 (30 %) 1.00 s/frame, ETA 14 s" in lines[1]
+    assert lines[-1].startswith("frames 20/20 (100 %) 1.00 s/frame, ETA 0 s") and len(lines) == 5

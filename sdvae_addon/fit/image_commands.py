@@ -30,7 +30,8 @@ def cmd_fit_image(args) -> int:
 
 
 class EtaPrinter:
-    """Progress on stderr: `stage done/total (percent), seconds a frame, ETA`, at most twice a second."""
+    """Progress on stderr: `stage done/total (percent), seconds a frame, ETA`, on a terminal in place at most twice
+    a second, into a log a line every 5 s."""
 
     def __init__(self, stream=None):
         import time
@@ -42,14 +43,16 @@ class EtaPrinter:
     def __call__(self, stage: str, done: int, total: int) -> None:
         now = self._time()
         if stage != self.stage:
-            self.stage, self.t0, self.n0, self.last = stage, now, done - 1, 0.0
-        if now - self.last < 0.5 and done < total:
+            self.stage, self.t0, self.n0, self.last = stage, now, done, -1e9  # the rate counts later frames
+        tty = getattr(self.stream, "isatty", lambda: False)()
+        if now - self.last < (0.5 if tty else 5.0) and done < total:
             return
         self.last = now
         rate = (now - self.t0) / max(done - self.n0, 1)
-        end = "\n" if done >= total else ""
-        print(f"\r{stage} {done}/{total} ({100 * done / max(total, 1):.0f} %) {rate:.2f} s/frame, "
-              f"ETA {rate * (total - done):.0f} s   ", end=end, file=self.stream, flush=True)  # fmt: skip
+        end = "\n" if done >= total or not tty else ""  # a log file gets one line per report
+        print(f"{chr(13) if tty else ''}{stage} {done}/{total} ({100 * done / max(total, 1):.0f} %) "
+              f"{rate:.2f} s/frame, ETA {rate * (total - done):.0f} s   ", end=end, file=self.stream,
+              flush=True)  # fmt: skip
 
 
 def _ranges(frames: list[int]) -> str:
