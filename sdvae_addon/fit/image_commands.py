@@ -1,5 +1,5 @@
-"""`python -m sdvae_addon fit-image` (a photo to a posed, lit, detailed face model) and `track` (a video to one identity and
-per-frame pose and expression); their modules are imported only when they run."""
+"""`python -m sdvae_addon fit-image` (a photo to a posed, lit, detailed face model) and `track` (a video to one
+identity and per-frame pose and expression); their modules are imported only when they run."""
 
 from __future__ import annotations
 

@@ -69,6 +69,23 @@ class LandmarkFit:
     seconds: dict[str, float]
 
 
+def minimise(params, energy, iterations: int, rounds: int = 1):
+    """LBFGS (strong Wolfe, 20 pairs of history) on `energy()` over the tensors `params`, `rounds` restarts of
+    `iterations` iterations each (a restart drops the curvature pairs, which helps after large early steps)."""
+    import torch
+
+    opt = torch.optim.LBFGS(params, lr=1, max_iter=iterations, line_search_fn="strong_wolfe", history_size=20)
+
+    def closure():
+        opt.zero_grad()
+        loss = energy()
+        loss.backward()
+        return loss
+
+    for _ in range(rounds):
+        opt.step(closure)
+
+
 def rodrigues(w):
     """(3,) axis-angle torch tensor (radians) -> (3, 3) rotation, differentiable also at w = 0."""
     import torch
@@ -202,22 +219,13 @@ def _fit(model, landmarks_px, camera, expression0, landmark_vertices, iterations
     tr = tr0.clone().requires_grad_(True)
     ident = torch.zeros(model.num_identities, dtype=dt, requires_grad=True)
     logit = torch.logit(torch.from_numpy(np.clip(e0, 0.02, 0.98))).clone().requires_grad_(True)
-    params = [rv, tr, ident, logit]
-    opt = torch.optim.LBFGS(params, lr=1, max_iter=iterations, line_search_fn="strong_wolfe", history_size=20)
 
     def energy():
         expr = torch.sigmoid(logit)
         pts = shape(ident, expr) @ rodrigues(rv).T + tr
         return data_term(pts) + IDENTITY_PRIOR * (ident**2).sum() + EXPRESSION_PRIOR * ((expr - e0_t) ** 2).sum()
 
-    def closure():
-        opt.zero_grad()
-        loss = energy()
-        loss.backward()
-        return loss
-
-    for _ in range(3):
-        opt.step(closure)
+    minimise([rv, tr, ident, logit], energy, iterations, rounds=3)
     with torch.no_grad():
         expr = torch.sigmoid(logit)
         pts = shape(ident, expr) @ rodrigues(rv).T + tr

@@ -15,7 +15,16 @@ import time
 import numpy as np
 
 from ..errors import FitError, ShapeError
-from .image_fit import EXPRESSION_PRIOR, IDENTITY_PRIOR, JAW_WEIGHT, Camera, _axis_angle, fit_landmarks_2d, project
+from .image_fit import (
+    EXPRESSION_PRIOR,
+    IDENTITY_PRIOR,
+    JAW_WEIGHT,
+    Camera,
+    _axis_angle,
+    fit_landmarks_2d,
+    minimise,
+    project,
+)
 
 FRAME_ITERATIONS = 20  # Levenberg-Marquardt steps per frame at most (warm started: 15 reach the optimum ±0.01 px)
 TEMPORAL_PRIOR = 2e-3  # weight of |expression - the previous frame's|² (the filter does the rest)
@@ -138,8 +147,6 @@ def fit_identity(model, landmarks_px: list[np.ndarray], expressions0: list[np.nd
         trs = [torch.from_numpy(s.translation_cm.copy()).requires_grad_(True) for s in singles]
         logits = [_logit(s.expression).clone().requires_grad_(True) for s in singles]
         e0s = [torch.from_numpy(np.clip(np.asarray(e, np.float64), 0, 1)) for e in expressions0]
-        opt = torch.optim.LBFGS([ident, *rvs, *trs, *logits], lr=1, max_iter=iterations,
-                                line_search_fn="strong_wolfe", history_size=20)  # fmt: skip
 
         def points(k):
             from .image_fit import rodrigues
@@ -155,14 +162,7 @@ def fit_identity(model, landmarks_px: list[np.ndarray], expressions0: list[np.nd
                 total = total + EXPRESSION_PRIOR * ((torch.sigmoid(logits[k]) - e0s[k]) ** 2).sum()
             return total
 
-        def closure():
-            opt.zero_grad()
-            loss = energy()
-            loss.backward()
-            return loss
-
-        for _ in range(3):
-            opt.step(closure)
+        minimise([ident, *rvs, *trs, *logits], energy, iterations, rounds=3)
         with torch.no_grad():
             rmse, params = [], []
             for k, (target, _, _, ok) in enumerate(data):
