@@ -1,0 +1,203 @@
+"""What linear models can reach on the synthetic corpus: the measurements behind issue 17's next steps.
+
+    python scripts/model_bounds.py generate --identities 1000 --out /tmp/bounds/stream.npy   # ~16 min, 2.6 GB
+    python scripts/model_bounds.py pca --stream /tmp/bounds/stream.npy --data data/corpus     # ~10 min
+    python scripts/model_bounds.py local-edit --stream /tmp/bounds/stream.npy --data data/corpus [--source capture]
+
+`generate` draws fresh identities from the training stream (`train --stream`'s generator and seed, 1000 + the
+corpus seed: never a corpus identity), all 20 expressions each, as the corpus stores them (captured, misregistered,
+aligned; float16). `pca` scores PCA-128 on the corpus' test maps fitted on (a) the stored training maps, (b) as many
+stream maps spread over all stream identities, (c) up to 16,000 stream maps, PCA-256 on those, and (d) one PCA-128
+per expression (each on that expression's stream maps): (d) against (c) is what conditioning a linear basis on the
+expression can buy. `local-edit` fits, texel by texel, the best linear predictor of each expression's change from
+the neutral map's 3×3 neighbourhood (and its products with the normalised age) over the stream identities, and
+scores it on test identities against the generator's expected map at that expression, beside leaving the map
+unchanged and the training mean delta: with `--source capture` (default) the source is the corpus' neutral capture
+(a raw scan's situation: the fit also learns to remove capture noise), with `--source expected` the generator's
+expected neutral map (the fit, trained on captures, then removes texture that is real). Prints JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+RADIUS = 1  # 3×3 neighbourhood
+RIDGE = 1e-3  # per texel, times the number of identities
+
+
+def stream_ages(seed: int, n: int) -> np.ndarray:
+    """The ages the generator draws for stream identities 0..n-1 (its first draw; see `DetailGenerator.identity`)."""
+    from sdvae_addon.corpus.generator import AGE_MAX, AGE_MIN
+
+    return np.array(
+        [np.random.default_rng(np.random.SeedSequence([seed, i, 0x5D7AE])).uniform(AGE_MIN, AGE_MAX) for i in range(n)],
+        np.float32,
+    )
+
+
+def cmd_generate(args) -> dict:
+    from sdvae_addon.corpus.store import Corpus
+    from sdvae_addon.model.stream import GeneratorSettings, IdentityStream, stream_seed
+
+    corpus = Corpus(args.data)
+    seed = stream_seed(corpus, None)
+    settings = GeneratorSettings.of_corpus(corpus, seed)
+    out = np.lib.format.open_memmap(args.out, "w+", np.float16, (args.identities, 20, corpus.size, corpus.size))
+    t = time.perf_counter()
+    with IdentityStream(settings, workers=args.workers) as s:
+        s.request(range(args.identities))
+        for i in range(args.identities):
+            out[i] = s.get(i)["maps"]
+            s.keep_only([])
+            if i % 50 == 0:
+                print(f"{i}/{args.identities} identities, {time.perf_counter() - t:.0f} s", file=sys.stderr)
+    out.flush()
+    return {"identities": args.identities, "stream_seed": seed, "seconds": round(time.perf_counter() - t, 1)}
+
+
+def _corpus(data):
+    from sdvae_addon.corpus.store import Corpus
+
+    c = Corpus(data)
+    mask = np.abs(c.maps(c.indices("train")[:64])).sum(0) > 0
+    return c, mask
+
+
+def cmd_pca(args) -> dict:
+    from sdvae_addon.model.baselines import PCABaseline, rmse_mm
+
+    c, mask = _corpus(args.data)
+    te = c.indices("test")
+    x_test = c.maps(te).astype(np.float32)
+    e_test = c.expression[te]
+    s = np.load(args.stream, mmap_mode="r")
+    n = s.shape[0]
+    out: dict = {"test_maps": len(te), "stream_identities": n}
+
+    def score(pca):
+        return rmse_mm(pca.reconstruct(x_test), x_test, mask)
+
+    tr = c.indices("train")
+    out["pca128_stored"] = score(PCABaseline.fit(c.maps(tr), 128, mask))
+    pick = np.random.default_rng(0).choice(n * 20, len(tr), replace=False)
+    spread = np.stack([s[i // 20, i % 20] for i in pick])
+    out[f"pca128_stream_{len(tr)}_maps"] = score(PCABaseline.fit(spread, 128, mask))
+    del spread
+    many = s.reshape(n * 20, *s.shape[2:])[: min(n * 20, 16000)]
+    out[f"pca128_stream_{len(many)}_maps"] = score(PCABaseline.fit(many, 128, mask))
+    out[f"pca256_stream_{len(many)}_maps"] = score(PCABaseline.fit(many, 256, mask))
+    pred = np.zeros_like(x_test)
+    for e in range(20):
+        sel = e_test == e
+        pred[sel] = PCABaseline.fit(np.ascontiguousarray(s[:, e]), 128, mask).reconstruct(x_test[sel])
+    out["pca128_per_expression"] = rmse_mm(pred, x_test, mask)
+    return out
+
+
+def _features(x: np.ndarray, age_norm: np.ndarray) -> np.ndarray:
+    """(n, H, W) maps → (n, H, W, F): the 3×3 neighbourhood, its products with the age, 1 and the age."""
+    r, h, w = RADIUS, x.shape[1], x.shape[2]
+    p = np.pad(x, ((0, 0), (r, r), (r, r)))
+    offsets = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
+    nb = np.stack([p[:, r + dy : r + dy + h, r + dx : r + dx + w] for dy, dx in offsets], -1)
+    a = age_norm[:, None, None, None].astype(np.float32)
+    ones = np.ones(nb.shape[:3] + (1,), np.float32)
+    return np.concatenate([nb, nb * a, ones, ones * a], -1)
+
+
+def cmd_local_edit(args) -> dict:
+    from sdvae_addon.corpus import synth
+    from sdvae_addon.corpus.store import Corpus
+    from sdvae_addon.model import normalise_age
+    from sdvae_addon.model.stream import stream_seed
+
+    c, mask = _corpus(args.data)
+    s = np.load(args.stream, mmap_mode="r")
+    n, size = s.shape[0], s.shape[2]
+    synth._init_worker(None, size)
+    gen, table = synth._WORKER["gen"], synth._WORKER["table"]
+    ages = normalise_age(stream_ages(stream_seed(Corpus(args.data), None), n))
+    test_ids = np.unique(c.identity[c.indices("test")])[: args.test_identities]
+    people = [gen.identity(int(c.meta["seed"]), int(i)) for i in test_ids]
+    if args.source == "capture":
+        x_src = np.stack([c.maps(c.indices("test", identity=[int(i)], expression=0))[0] for i in test_ids])
+    else:
+        x_src = np.stack([gen.render(p, table[0]) for p in people])
+    f_test = _features(x_src.astype(np.float32), normalise_age(np.array([p.age for p in people], np.float32)))
+    x_n = np.asarray(s[:, 0], np.float32)
+    f_train = _features(x_n, ages)
+    nf, hw, rows = f_train.shape[-1], size * size, 16
+    g_inv = np.zeros((hw, nf, nf), np.float32)
+    for r0 in range(0, size, rows):
+        t = f_train[:, r0 : r0 + rows].reshape(n, -1, nf).transpose(1, 0, 2)
+        g = np.matmul(t.transpose(0, 2, 1), t) + RIDGE * n * np.eye(nf, dtype=np.float32)
+        g_inv[r0 * size : (r0 + rows) * size] = np.linalg.inv(g)
+    sums = {"unchanged": 0.0, "mean delta": 0.0, "local": 0.0, "dot": 0.0}
+    per: dict = {}
+    m = mask
+    for e in range(1, 20):
+        y = np.asarray(s[:, e], np.float32) - x_n
+        k = np.zeros((hw, nf), np.float32)
+        for r0 in range(0, size, rows):
+            t = f_train[:, r0 : r0 + rows].reshape(n, -1, nf).transpose(1, 0, 2)
+            b = np.matmul(t.transpose(0, 2, 1), y[:, r0 : r0 + rows].reshape(n, -1).T[:, :, None])[..., 0]
+            k[r0 * size : (r0 + rows) * size] = np.einsum("pfg,pg->pf", g_inv[r0 * size : (r0 + rows) * size], b)
+        pred = np.einsum("nhwf,hwf->nhw", f_test, k.reshape(size, size, nf)) * m
+        change = np.stack([gen.render(p, table[e]) for p in people]) - x_src
+        mean_delta = y.mean(0) * m
+        sse = {
+            "unchanged": float((change[:, m] ** 2).sum()),
+            "mean delta": float(((change - mean_delta)[:, m] ** 2).sum()),
+            "local": float(((change - pred)[:, m] ** 2).sum()),
+        }
+        dot = float((change[:, m] * pred[:, m]).sum())
+        for key, v in sse.items():
+            sums[key] += v
+        sums["dot"] += dot
+        texels = m.sum() * len(people)
+        per[c.expression_names[e]] = {key: float(np.sqrt(v / texels)) for key, v in sse.items()}
+        per[c.expression_names[e]]["local_change_captured"] = dot / sse["unchanged"]
+        print(e, per[c.expression_names[e]], file=sys.stderr)
+    texels = m.sum() * len(people) * 19
+    return {
+        "source": args.source,
+        "stream_identities": n,
+        "test_identities": len(people),
+        "rmse_mm": {key: float(np.sqrt(sums[key] / texels)) for key in ("unchanged", "mean delta", "local")},
+        "local_change_captured": sums["dot"] / sums["unchanged"],
+        "local_r2": 1.0 - sums["local"] / sums["unchanged"],
+        "per_expression": per,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="what", required=True)
+    g = sub.add_parser("generate", help="draw stream identities into one .npy (float16, (N, 20, H, W))")
+    g.add_argument("--identities", type=int, default=1000)
+    g.add_argument("--workers", type=int, default=2)
+    g.add_argument("--out", required=True)
+    for name, fn in (("generate", cmd_generate), ("pca", cmd_pca), ("local-edit", cmd_local_edit)):
+        p = g if name == "generate" else sub.add_parser(name)
+        p.add_argument("--data", default="data/corpus", help="the stored corpus (test identities, split, seed)")
+        if name != "generate":
+            p.add_argument("--stream", required=True, help="the file `generate` wrote")
+        if name == "local-edit":
+            p.add_argument("--source", choices=["capture", "expected"], default="capture")
+            p.add_argument("--test-identities", type=int, default=20)
+        p.set_defaults(func=fn)
+    args = ap.parse_args(argv)
+    print(json.dumps(args.func(args), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
