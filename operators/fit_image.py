@@ -31,7 +31,8 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
                              description="A photo (JPEG, PNG, TIFF, WebP) or a fit-image params.json")  # fmt: skip
     image_name: StringProperty(name="Image", description="An image datablock to fit (instead of a file)")
     focal_mm: FloatProperty(name="Focal Length", default=0.0, min=0.0, max=2000.0, unit="CAMERA",
-                            description="36 mm-equivalent focal length (0: 50 mm)")  # fmt: skip
+                            description="36 mm-equivalent focal length (0: a photo file's EXIF "
+                                        "35 mm equivalent, else 50 mm)")  # fmt: skip
     age_years: FloatProperty(name="Age", default=40.0, min=1.0, max=100.0, description="The person's age")
     checkpoint: StringProperty(name="Checkpoint", default="default", description="SDVAE checkpoint name or path")
     seed: IntProperty(name="Seed", default=0, min=0, description="Identity code drawn for the details (no fitted one)")

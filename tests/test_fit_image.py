@@ -208,6 +208,9 @@ def test_photo_end_to_end(obama, ict_model):
     print(json.dumps(r["landmark_rmse_px"]), r["lighting"], r["time_s"], r["cpu_s"])
     # measured: 3.61 -> 1.42 px on a 234 px wide face; light RMSE 0.194 -> 0.101 with the smooth albedo
     assert r["faces_found"] == 1 and 200 < r["face_width_px"] < 270
+    # its EXIF has FocalLength 85 mm (a full-frame body) but no 35 mm equivalent: the 50 mm default, said so
+    assert r["focal_source"] == "default" and r["focal_mm"] == 50.0
+    assert any("85 mm without its 35 mm equivalent" in w for w in r["warnings"])
     assert r["landmark_rmse_px"]["after"] < 2.0 < r["landmark_rmse_px"]["before"]
     assert r["lighting"]["rmse_linear"] < 0.7 * r["lighting"]["rmse_linear_constant_albedo"]
     assert r["lighting"]["used_vertices"] > 4000
@@ -265,3 +268,26 @@ def test_cli_bad_photo_writes_nothing(tmp_path, capsys):
     assert "not a readable picture" in capsys.readouterr().err and not out.exists()
     with pytest.raises(SystemExit):
         main(["fit-image", str(tmp_path / "bad.jpg"), "--out", str(out), "--age", "300"])
+
+
+def _jpeg_with_exif(path, size, tags):
+    im = Image.new("RGB", size, (150, 110, 95))
+    exif = Image.Exif()
+    ifd = exif.get_ifd(0x8769)
+    for k, v in tags.items():
+        ifd[k] = v
+    im.save(path, exif=exif)
+    return path
+
+
+def test_exif_focal_length(tmp_path):
+    from sdvae_addon.fit.image import exif_focal
+
+    f = exif_focal(_jpeg_with_exif(tmp_path / "a.jpg", (300, 200), {0xA405: 85}))
+    assert f.focal_mm == 85.0 and f.source == "FocalLengthIn35mmFilm"
+    f = exif_focal(_jpeg_with_exif(tmp_path / "b.jpg", (300, 200), {0xA405: 28, 0x920A: 4.25}))  # a phone
+    assert f.focal_mm == 28.0
+    f = exif_focal(_jpeg_with_exif(tmp_path / "d.jpg", (300, 200), {0x920A: 50.0}))
+    assert f.focal_mm is None and "without its 35 mm equivalent" in f.source
+    f = exif_focal(_jpeg_with_exif(tmp_path / "e.jpg", (300, 200), {0xA405: 0}))  # a zero tag is no tag
+    assert f.focal_mm is None and f.source == "no focal length in EXIF"

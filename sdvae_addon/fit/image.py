@@ -59,6 +59,49 @@ def load_rgb(path: str | os.PathLike) -> np.ndarray:
         ) from None
 
 
+EXIF_IFD = 0x8769
+EXIF_FOCAL_35MM = 0xA405  # FocalLengthIn35mmFilm
+EXIF_FOCAL = 0x920A  # FocalLength, mm
+FOCAL_RANGE_MM = (8.0, 2000.0)  # 35 mm-equivalent focal lengths believed; outside: a corrupt tag
+
+
+@dataclasses.dataclass(frozen=True)
+class ExifFocal:
+    focal_mm: float | None  # 35 mm-equivalent, None when the file cannot say
+    source: str  # "FocalLengthIn35mmFilm", or why there is none
+
+
+def exif_focal(path: str | os.PathLike) -> ExifFocal:
+    """The 35 mm-equivalent focal length a photo's EXIF records (FocalLengthIn35mmFilm). FocalLength alone is not
+    used: it needs the sensor's size, and FocalPlaneXResolution refers to the sensor's pixels while editors rewrite
+    the picture's size (the shared Obama portrait: 85 mm on a full-frame body, resized to 910 px wide with its
+    EXIF size updated, would read as 430 mm); a wrong focal length biases depth and identity more than the 50 mm
+    default does. The reason is returned instead, for the fit's warnings."""
+    try:
+        from PIL import Image
+    except ImportError:
+        return ExifFocal(None, "pillow missing")
+    try:
+        with Image.open(Path(path).expanduser()) as im:
+            exif = im.getexif().get_ifd(EXIF_IFD)
+    except (OSError, ValueError, SyntaxError):
+        return ExifFocal(None, "no readable EXIF")
+
+    def number(tag):
+        try:
+            v = float(exif[tag])
+        except (KeyError, TypeError, ValueError, ZeroDivisionError):
+            return None
+        return v if np.isfinite(v) and v > 0 else None
+
+    f35, f = number(EXIF_FOCAL_35MM), number(EXIF_FOCAL)
+    if f35 is not None and FOCAL_RANGE_MM[0] <= f35 <= FOCAL_RANGE_MM[1]:
+        return ExifFocal(f35, "FocalLengthIn35mmFilm")
+    if f is not None:
+        return ExifFocal(None, f"EXIF focal length {f:g} mm without its 35 mm equivalent")
+    return ExifFocal(None, "no focal length in EXIF")
+
+
 def to_rgb8(im) -> np.ndarray:
     """(H, W, 3) uint8 RGB of any PIL image mode: 16-bit and float are scaled from their range, alpha composited
     over mid grey (a transparent background must not look like skin or hair), CMYK converted by PIL."""

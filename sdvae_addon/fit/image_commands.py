@@ -110,7 +110,12 @@ def add_parsers(sub, whole) -> None:
     )
     p.add_argument("image", help="the photo (JPEG, PNG, TIFF, WebP; grey, 16-bit, CMYK, RGBA and EXIF rotation ok)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--focal-mm", type=float, metavar="F", help="focal length, 36 mm-sensor equivalent (default 50)")
+    p.add_argument(
+        "--focal-mm",
+        type=float,
+        metavar="F",
+        help="focal length, 36 mm-sensor equivalent (default: the EXIF's, else 50)",
+    )
     p.add_argument("--age", type=_age, metavar="YEARS", help="age of the detail map (default: fitted, from 40)")
     p.add_argument("--iterations", type=whole(1), default=60, metavar="N", help="LBFGS iterations per round")
     p.add_argument("--mediapipe-model", metavar="FILE", help="face_landmarker.task (default: the installed one)")

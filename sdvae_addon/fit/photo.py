@@ -16,8 +16,8 @@ import numpy as np
 
 from ..errors import FitError, ShapeError
 from ..paths import atomic_path, atomic_write_text
-from .image import PhotoFace, PhotoLandmarker, expression_from_blendshapes, load_rgb
-from .image_fit import Camera, LandmarkFit, fit_landmarks_2d, posed_vertices, project
+from .image import PhotoFace, PhotoLandmarker, exif_focal, expression_from_blendshapes, load_rgb
+from .image_fit import DEFAULT_FOCAL_MM, Camera, LandmarkFit, fit_landmarks_2d, posed_vertices, project
 from .image_light import Lighting, fit_lighting, shade, vertex_normals
 from .shading import ShadingConfig, ShadingFit, ShadingProblem
 
@@ -85,7 +85,14 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
 
     times["import_torch"] = time.perf_counter() - t0
     e0, _ = expression_from_blendshapes(face.blendshapes, model.expression_names)
-    camera = Camera.for_picture(rgb.shape[1], rgb.shape[0], config.focal_mm)
+    warnings = list(face.warnings)
+    focal_mm, focal_source = config.focal_mm, "option"
+    if focal_mm is None:
+        exif = exif_focal(source) if not isinstance(source, np.ndarray) else None
+        focal_mm, focal_source = (exif.focal_mm, f"EXIF {exif.source}") if exif and exif.focal_mm else (None, "default")
+        if exif and exif.focal_mm is None and exif.source.startswith("EXIF focal length"):
+            warnings.append(f"{exif.source}: using {DEFAULT_FOCAL_MM:g} mm; give the 35 mm-equivalent focal length")
+    camera = Camera.for_picture(rgb.shape[1], rgb.shape[0], focal_mm)
     fit = fit_landmarks_2d(model, face.landmarks_px, camera, expression0=e0, landmark_vertices=None,
                            iterations=config.iterations)  # fmt: skip
     times.update({f"fit_{k}": v for k, v in fit.seconds.items()})
@@ -95,7 +102,6 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
     times["lighting"] = time.perf_counter() - t0
     age = DEFAULT_AGE if config.age_years is None else float(config.age_years)
     detail = problem = None
-    warnings = list(face.warnings)
     if config.detail:
         from .shading import build_problem, fit_shading_sdvae
 
@@ -118,6 +124,8 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
     report = {
         "image": what,
         "size_px": [int(rgb.shape[1]), int(rgb.shape[0])],
+        "focal_mm": camera.focal_mm,
+        "focal_source": focal_source,
         "faces_found": face.faces_found,
         "face_width_px": face.face_width_px,
         "landmark_rmse_px": {"before": fit.rmse_px_before, "after": fit.rmse_px},
