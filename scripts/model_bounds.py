@@ -34,13 +34,10 @@ RIDGE = 1e-3  # per texel, times the number of identities
 
 
 def stream_ages(seed: int, n: int) -> np.ndarray:
-    """The ages the generator draws for stream identities 0..n-1 (its first draw; see `DetailGenerator.identity`)."""
-    from sdvae_addon.corpus.generator import AGE_MAX, AGE_MIN
+    """The ages the generator draws for stream identities 0..n-1."""
+    from sdvae_addon.corpus.generator import identity_age
 
-    return np.array(
-        [np.random.default_rng(np.random.SeedSequence([seed, i, 0x5D7AE])).uniform(AGE_MIN, AGE_MAX) for i in range(n)],
-        np.float32,
-    )
+    return np.array([identity_age(seed, i) for i in range(n)], np.float32)
 
 
 def cmd_generate(args) -> dict:

@@ -26,6 +26,7 @@ class DetailModel:
     expression_names: tuple[str, ...]
     prior: object | None  # GaussianMixturePrior
     source: str
+    edit_head: object | None = None  # model.edit_head.EditHead, beside the checkpoint (residual edits use it)
 
     @classmethod
     def load(cls, name_or_path="default", device: str = "cpu") -> DetailModel:
@@ -35,7 +36,10 @@ class DetailModel:
         names = tuple(loaded.meta.get("code_names") or ())
         if len(names) != loaded.config.expressions:
             names = tuple(f"e{k:02d}" for k in range(loaded.config.expressions))
-        return cls(loaded.model, names, loaded.prior, str(loaded.path))
+        from .model.edit_head import load_beside
+
+        head = load_beside(loaded.path, names, loaded.config.size)
+        return cls(loaded.model, names, loaded.prior, str(loaded.path), head)
 
     @property
     def latent(self) -> int:
@@ -114,11 +118,14 @@ class DetailModel:
         target_expression=None,
         target_age_years: float | np.ndarray = 30.0,
         mode: str = "residual",
+        local: bool = True,
     ) -> np.ndarray:
         """A map (H, W) or maps (B, H, W) in mm moved to a target expression and age.
 
-        "residual" (default; for maps from a file, scan or fit): source + G(z, target) - G(z, source): the map
-        keeps its own detail and gains the model's change; at the source state it comes back exactly. "direct":
+        "residual" (default; for maps from a file, scan or fit): source + G(z, target) - G(z, source), plus the
+        edit head's change of the source itself when the checkpoint has one and `local` (its own furrows deepened
+        and its capture noise taken out, per expression): the map keeps its own detail and gains the model's
+        change; at the source state it comes back exactly. "direct":
         G(z, target). `z_id` None: the maps' own codes (encoded). Expressions as in `decode`; the source state is
         what the map shows (neutral and 30 years unless given)."""
         from .runtime import EDIT_MODES, residual_edit
@@ -143,6 +150,8 @@ class DetailModel:
         same = np.all(codes[0] == codes[1], axis=1) & (ages[0] == ages[1])
         source[same] = target[same]  # at the source state the edit is the map itself, whatever the batch order
         out = residual_edit(x, target, source)
+        if local and self.edit_head is not None:
+            out += self.edit_head.change(x, codes[0], codes[1], ages[0])
         return out[0] if single else out
 
     def sample(self, n: int = 1, seed: int = 0) -> np.ndarray:

@@ -477,7 +477,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-identities", type=int, metavar="N", help="evaluate the first N test identities only (quick checks)"
     )
+    p.add_argument("--edit-head", metavar="FILE", help="edit head to score (default: the one beside the checkpoint)")
     p.set_defaults(func=_model("cmd_eval"))
+
+    p = sub.add_parser(
+        "edit-head",
+        help="fit the edit head (the local part of residual edits) on fresh identities",
+        description="Fit, in closed form, the edit head that residual edits add beside the decoder's change: per "
+        "preset expression and 4x4-texel block, a linear function of the source map's 3x3 neighbourhood (and its "
+        "product with the age) predicting that expression's change from the neutral capture, over identities drawn "
+        "from the corpus' training stream (never a corpus identity). Write it beside a checkpoint as "
+        "NAME.edit.safetensors (e.g. sdvae_addon/checkpoints/default.edit.safetensors) and the runtime, the API "
+        "and the add-on use it. About 0.6 s an identity to fit, plus generation (~1 s an identity per worker).",
+    )
+    p.add_argument("--data", required=True, help="the corpus (its generator settings, seed and expressions)")
+    p.add_argument("--out", required=True, metavar="FILE", help="the head to write (.edit.safetensors)")
+    p.add_argument("--identities", type=_whole(2), default=1000, metavar="N", help="stream identities (default 1000)")
+    p.add_argument("--workers", type=_whole(0), default=1, metavar="N", help="generator processes (default 1)")
+    p.add_argument("--stream-seed", type=int, metavar="S", help="the stream's seed (default 1000 + the corpus seed)")
+    p.add_argument(
+        "--maps", metavar="NPY", help="identities generated before (`scripts/model_bounds.py generate`) instead"
+    )
+    p.set_defaults(func=_model("cmd_edit_head"))
 
     p = sub.add_parser(
         "bench",

@@ -194,6 +194,7 @@ class DetailRuntime:
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self.cache_size = int(cache_size)
         self.decodes = 0  # decodes actually run (cache misses), for tests and benchmarks
+        self._edit_head = False  # not looked for yet (`edit_head`)
         if backend == "onnxruntime":
             self._decoder = load_onnx(info, "decoder", threads)
         elif not _have("torch"):
@@ -277,6 +278,15 @@ class DetailRuntime:
     def clear_cache(self) -> None:
         self._cache.clear()
 
+    @property
+    def edit_head(self):
+        """The checkpoint's edit head (`NAME.edit.safetensors` beside it; `model/edit_head.py`), or None."""
+        if self._edit_head is False:
+            from .model.edit_head import load_beside
+
+            self._edit_head = load_beside(self.info.path, self.expression_names, self.size)
+        return self._edit_head
+
     def edit(
         self,
         source_map_mm,
@@ -286,13 +296,16 @@ class DetailRuntime:
         target_code,
         target_age_years: float,
         mode: str = "residual",
+        local: bool = True,
     ) -> np.ndarray:
         """A map at a new expression and age: (H, W) float32 mm.
 
-        "residual" (for a map that came from a file, scan or fit): source + G(z, target) - G(z, source), which
-        keeps the map's own detail and returns it exactly at its source state; "direct": G(z, target), what the
-        model makes of the identity code alone. `z` None: the source map's own code (encoded). Both decodings come
-        through the cache, so an animation decodes the source state once."""
+        "residual" (for a map that came from a file, scan or fit): source + G(z, target) - G(z, source) + the edit
+        head's change of the source itself (when the checkpoint has one and `local`: the person's own furrows
+        deepened, the capture's noise taken out, per expression; `model/edit_head.py`), which keeps the map's own
+        detail and returns it exactly at its source state; "direct": G(z, target), what the model makes of the
+        identity code alone. `z` None: the source map's own code (encoded). Both decodings come through the
+        cache, so an animation decodes the source state once."""
         if mode not in EDIT_MODES:
             raise ShapeError(f"edit mode must be one of {EDIT_MODES}, got {mode!r}")
         x = np.asarray(source_map_mm, np.float32)
@@ -308,7 +321,11 @@ class DetailRuntime:
         target = self.decode(z, target_code, target_age_years)
         if mode == "direct":
             return target
-        return residual_edit(x, target, self.decode(z, source_code, source_age_years))
+        out = residual_edit(x, target, self.decode(z, source_code, source_age_years))
+        head = self.edit_head if local else None
+        if head is not None:
+            out += head.change(x, source_code, target_code, source_age_years)
+        return out
 
     # ------------------------------------------------------------------------------------------------------ encode
     def encode(self, map_mm) -> np.ndarray:

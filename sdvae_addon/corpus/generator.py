@@ -46,6 +46,16 @@ def age_factor(age: float) -> float:
     return max((float(age) - AGE_MIN) / (AGE_MAX - AGE_MIN), 0.0)
 
 
+def identity_rng(seed: int, index: int) -> np.random.Generator:
+    """The random stream identity `index` of corpus `seed` is drawn from."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index), 0x5D7AE]))
+
+
+def identity_age(seed: int, index: int) -> float:
+    """The age `DetailGenerator.identity(seed, index)` draws (its first draw), without drawing the rest."""
+    return float(identity_rng(seed, index).uniform(AGE_MIN, AGE_MAX))
+
+
 def activation_curve(x: np.ndarray) -> np.ndarray:
     """Wrinkles need some muscle effort before they show and saturate at strong effort."""
     x = np.clip(x, 0.0, 1.6)
@@ -95,9 +105,9 @@ class DetailGenerator:
     # --- identities -------------------------------------------------------------------------------------------
     def identity(self, seed: int, index: int, age: float | None = None) -> Identity:
         """Identity `index` of the corpus with `seed` (its age drawn in [16, 68] unless given)."""
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), 0x5D7AE]))
+        rng = identity_rng(seed, index)
         a = self.anatomy
-        drawn_age = float(rng.uniform(AGE_MIN, AGE_MAX))
+        drawn_age = float(rng.uniform(AGE_MIN, AGE_MAX))  # the first draw: `identity_age`
         skin = float(rng.lognormal(0.0, 0.22))  # overall skin laxity / depth of this person
         layers, gains, persist = [], [], []
         for family in self.family_names:

@@ -46,7 +46,9 @@ def resolve(name_or_path: str | os.PathLike) -> Path:
         if shipped.exists():
             return shipped
         names = (
-            sorted(q.stem for q in PACKAGE_CHECKPOINTS.glob("*.safetensors")) if PACKAGE_CHECKPOINTS.is_dir() else []
+            sorted(q.stem for q in PACKAGE_CHECKPOINTS.glob("*.safetensors") if "." not in q.stem)  # not NAME.edit
+            if PACKAGE_CHECKPOINTS.is_dir()
+            else []
         )
         raise CheckpointError(
             f"no checkpoint named {str(name_or_path)!r} (shipped: {', '.join(names) or 'none'}); "

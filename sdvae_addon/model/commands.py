@@ -243,6 +243,7 @@ def cmd_eval(args) -> int:
         face_model=args.ict_facekit,
         only=args.only,
         max_identities=args.max_identities,
+        edit_head=args.edit_head,
     )
     if args.json:
         print(json.dumps(report, indent=2))
@@ -250,4 +251,34 @@ def cmd_eval(args) -> int:
         from ..model.evaluate import markdown
 
         print(markdown(report))
+    return 0
+
+
+def cmd_edit_head(args) -> int:
+    from ..cli_util import progress_bar
+    from ..corpus.expressions import expression_table
+    from ..corpus.store import Corpus
+    from ..facemodel.ict import load_ict
+    from . import edit_head as eh
+    from .stream import stream_seed
+
+    _check_corpus(args.data)
+    corpus = Corpus(args.data)
+    seed = stream_seed(corpus, args.stream_seed)
+
+    table = expression_table(load_ict().expression_names)
+    bar = progress_bar("edit head", "identity")
+    if args.maps:
+        import numpy as np
+
+        from ..corpus.generator import identity_age
+
+        n = int(np.load(args.maps, mmap_mode="r").shape[0])
+        source = eh.npy_identities(args.maps, [identity_age(seed, i) for i in range(n)], bar)
+    else:
+        source = eh.stream_identities(corpus, args.identities, args.workers, seed, bar)
+    meta = {"corpus": str(corpus.meta.get("generator", "")), "stream_seed": seed, "maps": bool(args.maps)}
+    head = eh.fit_edit_head(source, table, corpus.expression_names, corpus.code_names, meta=meta)
+    path = head.save(args.out)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {head.meta['identities']} identities)")
     return 0

@@ -214,11 +214,13 @@ def evaluate(
     face_model=None,
     only: str = "all",
     max_identities: int | None = None,
+    edit_head=None,
 ) -> dict:
     """Evaluate the run (and sweep / ablation runs) on the corpus' test identities; write the report.
 
     `only="edits"`: the editing scores, Table 2 normalised and the code swap of the main run, without the
-    baselines' fits, the sweep and the noise tables. `max_identities`: the first N test identities only."""
+    baselines' fits, the sweep and the noise tables. `max_identities`: the first N test identities only.
+    `edit_head`: an edit head file to score as "residual + head" (default: the one beside the checkpoint)."""
     from ..corpus.store import Corpus
     from ..errors import ShapeError
     from . import checkpoint
@@ -290,7 +292,12 @@ def evaluate(
         report["disentangle"] = {"with": disentanglement(main.model, corpus, test_ids, mask)}
         report["budget"]["sdvae"] = _budget(main)
     # The edit alone (from the expected map), and a raw capture's situation (its noise kept by the edit).
-    codec = edits.NetCodec(main.model)
+    from . import edit_head as eh
+
+    head = eh.EditHead.load(edit_head) if edit_head else eh.load_beside(checkpoint.resolve(run))
+    if head is not None:
+        report["edit_head"] = {"path": str(edit_head or eh.head_path(checkpoint.resolve(run))), **head.meta}
+    codec = edits.NetCodec(main.model, head=head)
     for key, kind in (("edits", "expected"), ("edits_from_capture", "capture")):
         report[key] = (
             None if gen is None else edits.edit_scores(codec, corpus, mask, gen, baselines, test_ids, source_kind=kind)

@@ -44,6 +44,7 @@ EDIT_AGES = (16.0, 80.0)  # target ages are clipped to this (the generator extra
 BAND_TEXELS = (2.0, 8.0)  # the wrinkle band: wavelengths in texels
 SOURCE_TOLERANCE_MM = 1e-3  # the corpus map is the source when it is this close (RMS) to the generator's render
 METHODS = ("unchanged", "zero", "mean map", "mean delta", "direct", "residual")
+HEAD_METHOD = "residual + head"  # scored when the codec has an edit head (`edit_head.py`)
 KINDS = ("expression", "older", "younger")
 
 
@@ -61,6 +62,7 @@ class NetCodec:
 
     net: object
     batch: int = 32
+    head: object = None  # an edit_head.EditHead: scored as "residual + head"
 
     def encode(self, maps_mm):
         from .evaluate import _encode
@@ -155,14 +157,14 @@ def band_power(maps_mm: np.ndarray, mask: np.ndarray, weights: np.ndarray) -> np
 class _Scores:
     """Sums over the edits of one kind, per predictor."""
 
-    def __init__(self):
+    def __init__(self, methods=METHODS):
         self.edits = 0
         self.texels = 0
         self.true_change = 0.0  # Σ‖Δt‖²
         self.truth_sq = 0.0
         self.truth_band = 0.0
         self.delta_age = []
-        self.m = {k: dict(sse=0.0, dot=0.0, pp=0.0, sq=0.0, band=0.0, wins=0) for k in METHODS}
+        self.m = {k: dict(sse=0.0, dot=0.0, pp=0.0, sq=0.0, band=0.0, wins=0) for k in methods}
 
     def add(self, preds: dict, truth, source, mask, weights, delta_age=None):
         y = truth[:, mask].astype(np.float64)  # (K, M)
@@ -255,8 +257,10 @@ def edit_scores(
     neutral = neutral_index(corpus)
     n_expr = len(corpus.expression_names)
     weights = band_weights(corpus.size, band_texels)
-    kinds = {k: _Scores() for k in KINDS}
-    per_expr = {e: {m: 0.0 for m in METHODS} | {"true_change": 0.0, "texels": 0} for e in range(n_expr)}
+    head = getattr(codec, "head", None)
+    methods = (*METHODS, HEAD_METHOD) if head is not None else METHODS
+    kinds = {k: _Scores(methods) for k in KINDS}
+    per_expr = {e: {m: 0.0 for m in methods} | {"true_change": 0.0, "texels": 0} for e in range(n_expr)}
     recon_sse, recon_texels = 0.0, 0
     source_rms, sources_from = [], {"corpus": 0, "render": 0}
     swap = dict(own=0.0, swapped=0.0, truth=0.0, signal=0.0, truth_diff=0.0, texels=0, pairs=0)
@@ -313,6 +317,10 @@ def edit_scores(
             "direct": g,
             "residual": residual_edit(x, g, g_source),
         }
+        if head is not None:  # the local part of the edit: the expressions' changes of x itself (none for age)
+            sources = np.repeat(x[None], len(t_codes), 0)
+            local = head.change(sources, codes[neutral], t_codes, np.full(len(t_codes), age, np.float32))
+            preds[HEAD_METHOD] = preds["residual"] + local
         preds = {k: np.broadcast_to(v, truth.shape) for k, v in preds.items()}
         expr = [e for e in range(n_expr) if e != neutral]
         for kind, sel, delta_age in (
@@ -346,7 +354,7 @@ def edit_scores(
         "kinds": {k: s.result() for k, s in kinds.items()},
         "per_expression_rmse_mm": {
             corpus.expression_names[e]: {
-                k: float(np.sqrt(acc[k] / max(acc["texels"], 1))) for k in (*METHODS, "true_change")
+                k: float(np.sqrt(acc[k] / max(acc["texels"], 1))) for k in (*methods, "true_change")
             }
             for e, acc in per_expr.items()
         },
@@ -461,6 +469,7 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
                 ]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
         cols = ("true_change", "unchanged", "mean delta", "direct", "residual")
+        cols += (HEAD_METHOD,) if HEAD_METHOD in next(iter(per.values())) else ()
         lines += ["", "| RMSE per expression (mm) | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
         for name, v in per.items():
             lines.append(f"| {name} | " + " | ".join(f"{v[c]:.4f}" for c in cols) + " |")

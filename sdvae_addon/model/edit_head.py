@@ -1,0 +1,307 @@
+"""The edit head: the part of a residual edit that comes from the map itself, not from its identity code.
+
+A residual edit moves a map x (a scan's, a file's, a fit's) from its source state (expression code s, age a) to a
+target expression t as
+
+    x + G(z, t) − G(z, s) + H(x; s, t, a)
+
+G's change carries what the 128-number identity code holds. H moves what the code cannot hold: the person's own
+fine furrows, which deepen with the expression, and the capture's noise, which the truth at the target does not
+have. For each preset expression p of the corpus and each block of B × B texels, H is a linear function of x's
+3 × 3 neighbourhood and of its products with the normalised age (20 numbers, with a constant and the age):
+
+    Δ_p(x, a)[texel] = f(x, a)[texel] · k_p[block]
+
+fitted in closed form: ridge regression, the normal equations of every texel of a block pooled, over freshly
+generated identities (the training stream's generator and seed, never a corpus identity), predicting each preset's
+captured map minus the neutral capture from the neutral capture. The weights are interpolated bilinearly between
+block centres when applied. An arbitrary expression code is read as non-negative weights α of the presets' codes
+(c ≈ Σ_p α_p c_p, projected gradient), so H(x; s, t, a) = Σ_p (α_p(t) − α_p(s)) Δ_p(x, a): zero at the source state,
+linear between presets. Age edits at one expression get no H (the stream renders each person at one age).
+
+Numpy only (the runtime imports it in stock Blender); fitting draws identities through `model.stream`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CheckpointError, ShapeError
+from ..paths import atomic_path
+
+log = logging.getLogger(__name__)
+
+FORMAT = "sdvae-edit-head"
+FORMAT_VERSION = 1
+RADIUS = 1  # the neighbourhood: (2R + 1)² texels
+BLOCK = 4  # texels per block side: 64 × 64 blocks on a 256² map
+RIDGE = 1e-3  # times the mean diagonal of a block's normal matrix
+NNLS_ITERATIONS = 300
+
+
+def _age_norm(age_years) -> np.ndarray:
+    from . import normalise_age
+
+    return np.asarray(normalise_age(np.asarray(age_years, np.float32)), np.float32)
+
+
+def features(maps_mm: np.ndarray, age_years, radius: int = RADIUS) -> np.ndarray:
+    """(B, H, W) maps and (B,) ages → (B, H, W, F) float32: the (2R+1)² neighbourhood (zero outside the map), the
+    same times the normalised age, 1 and the normalised age; F = 2 (2R+1)² + 2."""
+    x = np.asarray(maps_mm, np.float32)
+    b, h, w = x.shape
+    r = int(radius)
+    p = np.pad(x, ((0, 0), (r, r), (r, r)))
+    nb = np.stack(
+        [p[:, r + dy : r + dy + h, r + dx : r + dx + w] for dy in range(-r, r + 1) for dx in range(-r, r + 1)], -1
+    )
+    a = np.broadcast_to(_age_norm(age_years), (b,))[:, None, None, None]
+    ones = np.ones((b, h, w, 1), np.float32)
+    return np.concatenate([nb, nb * a, ones, ones * a], -1)
+
+
+def _bilinear_weights(n_blocks: int, block: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each texel index along one axis: the two block indices and the weight of the second (block centres)."""
+    pos = (np.arange(n_blocks * block) + 0.5) / block - 0.5
+    lo = np.clip(np.floor(pos).astype(np.int64), 0, n_blocks - 1)
+    hi = np.clip(lo + 1, 0, n_blocks - 1)
+    t = np.clip(pos - lo, 0.0, 1.0).astype(np.float32)
+    t[hi == lo] = 0.0
+    return lo, hi, t
+
+
+def upsample(blocks: np.ndarray, block: int) -> np.ndarray:
+    """(L, L, ...) per-block values → (L·block, L·block, ...) bilinear between block centres (clamped at edges)."""
+    lo, hi, t = _bilinear_weights(blocks.shape[0], block)
+    shape = (-1,) + (1,) * (blocks.ndim - 1)
+    rows = blocks[lo] * (1 - t).reshape(shape) + blocks[hi] * t.reshape(shape)
+    lo, hi, t = _bilinear_weights(blocks.shape[1], block)
+    shape = (1, -1) + (1,) * (blocks.ndim - 2)
+    return rows[:, lo] * (1 - t).reshape(shape) + rows[:, hi] * t.reshape(shape)
+
+
+def preset_weights(codes: np.ndarray, presets: np.ndarray, iterations: int = NNLS_ITERATIONS) -> np.ndarray:
+    """(B, E) expression codes → (B, P) non-negative α minimising ‖c − αᵀ presets‖² (projected gradient with
+    Nesterov momentum; P is small). A code equal to a preset gives that preset's one-hot weights."""
+    c = np.atleast_2d(np.asarray(codes, np.float64))
+    p = np.asarray(presets, np.float64)
+    gram = p @ p.T
+    rhs = c @ p.T  # (B, P)
+    step = 1.0 / max(float(np.linalg.eigvalsh(gram).max()), 1e-12)
+    a = np.zeros_like(rhs)
+    y, t = a.copy(), 1.0
+    for _ in range(int(iterations)):
+        a_next = np.maximum(y - step * (y @ gram - rhs), 0.0)
+        t_next = 0.5 * (1 + np.sqrt(1 + 4 * t * t))
+        y = a_next + (t - 1) / t_next * (a_next - a)
+        a, t = a_next, t_next
+    return a.astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EditHead:
+    """Per preset expression and block, the weights of the local edit (see the module docstring)."""
+
+    weights: np.ndarray  # (P, L, L, F) float32
+    presets: np.ndarray  # (P, E) float32 the presets' expression codes (the neutral one excluded: its Δ is 0)
+    preset_names: tuple[str, ...]
+    code_names: tuple[str, ...]
+    block: int
+    radius: int
+    meta: dict
+
+    @property
+    def size(self) -> int:
+        return self.weights.shape[1] * self.block
+
+    def change(self, maps_mm, source_codes, target_codes, age_years) -> np.ndarray:
+        """(B, H, W) or (H, W) maps at source codes (B, E) and ages (B,) → the head's change to target codes (B, E):
+        the presets' weights mixed by α(target) − α(source) per block, interpolated, applied to the maps' features."""
+        x = np.asarray(maps_mm, np.float32)
+        single = x.ndim == 2
+        x = x[None] if single else x
+        if x.ndim != 3 or x.shape[1:] != (self.size, self.size):
+            raise ShapeError(f"the edit head moves ({self.size}, {self.size}) maps, got {x.shape}")
+        b, e = len(x), self.presets.shape[1]
+        s = np.broadcast_to(np.asarray(source_codes, np.float32), (b, e))
+        t = np.broadcast_to(np.asarray(target_codes, np.float32), (b, e))
+        ages = np.broadcast_to(np.asarray(age_years, np.float32), (b,))
+        da = preset_weights(t, self.presets) - preset_weights(s, self.presets)  # (B, P)
+        out = np.zeros_like(x)
+        for i in np.flatnonzero(np.abs(da).max(axis=1) > 1e-6):
+            k = upsample(np.tensordot(da[i], self.weights, axes=1), self.block)  # (H, W, F)
+            out[i] = np.einsum("hwf,hwf->hw", features(x[i : i + 1], ages[i : i + 1], self.radius)[0], k)
+        return out[0] if single else out
+
+    # ------------------------------------------------------------------------------------------------- files
+    def save(self, path: str | os.PathLike) -> Path:
+        from safetensors.numpy import save_file
+
+        path = Path(path)
+        config = {"block": self.block, "radius": self.radius, "size": self.size}
+        metadata = {
+            "format": FORMAT,
+            "format_version": str(FORMAT_VERSION),
+            "config": json.dumps(config),
+            "preset_names": json.dumps(list(self.preset_names)),
+            "code_names": json.dumps(list(self.code_names)),
+            "meta": json.dumps(self.meta),
+        }
+        tensors = {"weights": self.weights.astype(np.float16), "presets": self.presets.astype(np.float32)}
+        with atomic_path(path) as tmp:
+            save_file(tensors, str(tmp), metadata=metadata)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> EditHead:
+        from safetensors import safe_open
+
+        path = Path(path)
+        try:
+            with safe_open(str(path), framework="numpy") as f:
+                md = f.metadata() or {}
+                weights = f.get_tensor("weights").astype(np.float32)
+                presets = f.get_tensor("presets").astype(np.float32)
+        except Exception as e:  # safetensors raises its own SafetensorError
+            raise CheckpointError(f"{path} is not a readable edit head ({type(e).__name__}: {e})") from None
+        if md.get("format") != FORMAT:
+            raise CheckpointError(f"{path} is a safetensors file but not an SDVAE edit head")
+        if int(md.get("format_version", 0)) > FORMAT_VERSION:
+            raise CheckpointError(f"{path} is an edit head from a newer version: update the add-on")
+        try:
+            config = json.loads(md["config"])
+            head = cls(
+                weights,
+                presets,
+                tuple(json.loads(md["preset_names"])),
+                tuple(json.loads(md["code_names"])),
+                int(config["block"]),
+                int(config["radius"]),
+                json.loads(md.get("meta", "{}")),
+            )
+        except (KeyError, ValueError) as e:
+            raise CheckpointError(f"{path}: its settings cannot be read ({e}); the file is damaged") from None
+        nf = 2 * (2 * head.radius + 1) ** 2 + 2
+        if weights.ndim != 4 or weights.shape[-1] != nf or weights.shape[0] != len(presets):
+            raise CheckpointError(f"{path}: weights of shape {weights.shape} do not match its settings")
+        if not (np.isfinite(weights).all() and np.isfinite(presets).all()):
+            raise CheckpointError(f"{path} holds NaN or infinity: it is damaged")
+        return head
+
+
+def head_path(checkpoint_path: str | os.PathLike) -> Path:
+    """Where a checkpoint's edit head lives: `NAME.edit.safetensors` beside `NAME.safetensors`."""
+    p = Path(checkpoint_path)
+    return p.with_name(f"{p.stem}.edit.safetensors")
+
+
+def load_beside(checkpoint_path, code_names=None, size=None) -> EditHead | None:
+    """The edit head beside a checkpoint, or None when there is none or it does not fit the model (logged)."""
+    p = head_path(checkpoint_path)
+    if not p.is_file():
+        return None
+    head = EditHead.load(p)
+    if code_names is not None and tuple(code_names) != head.code_names:
+        log.warning("ignoring %s: it was fitted for other expression codes", p)
+        return None
+    if size is not None and int(size) != head.size:
+        log.warning("ignoring %s: it moves %d² maps, the model makes %d²", p, head.size, size)
+        return None
+    return head
+
+
+# ----------------------------------------------------------------------------------------------------- fitting
+class _Accumulator:
+    """Pooled normal equations per block: G (L, L, F, F) and, per preset, b (P, L, L, F)."""
+
+    def __init__(self, size: int, presets: int, block: int, radius: int):
+        if size % block:
+            raise ShapeError(f"the block ({block}) must divide the map size ({size})")
+        self.block, self.radius, self.n = block, radius, size // block
+        nf = 2 * (2 * radius + 1) ** 2 + 2
+        self.gram = np.zeros((self.n, self.n, nf, nf), np.float64)
+        self.rhs = np.zeros((presets, self.n, self.n, nf), np.float64)
+        self.identities = 0
+
+    def _blocks(self, a: np.ndarray) -> np.ndarray:  # (H, W, ...) → (L, L, B², ...)
+        n, b = self.n, self.block
+        return a.reshape(n, b, n, b, *a.shape[2:]).swapaxes(1, 2).reshape(n, n, b * b, *a.shape[2:])
+
+    def add(self, neutral_mm: np.ndarray, changes_mm: np.ndarray, age_years: float) -> None:
+        nb, nf = self.n * self.n, self.gram.shape[-1]
+        f = self._blocks(features(neutral_mm[None], [age_years], self.radius)[0]).reshape(nb, -1, nf)  # (L², B², F)
+        ft = f.transpose(0, 2, 1)
+        self.gram += (ft @ f).reshape(self.gram.shape)
+        y = self._blocks(np.moveaxis(changes_mm, 0, -1)).reshape(nb, -1, len(changes_mm))  # (L², B², P)
+        self.rhs += np.moveaxis((ft @ y).reshape(self.n, self.n, nf, -1), -1, 0)
+        self.identities += 1
+
+    def solve(self, ridge: float = RIDGE) -> np.ndarray:
+        g = self.gram.copy()
+        scale = np.trace(g, axis1=-2, axis2=-1) / g.shape[-1]  # (L, L)
+        g[..., np.arange(g.shape[-1]), np.arange(g.shape[-1])] += ridge * np.maximum(scale, 1e-12)[..., None]
+        k = np.linalg.solve(g[None], self.rhs[..., None])[..., 0]  # (P, L, L, F)
+        return k.astype(np.float32)
+
+
+def fit_edit_head(
+    identities: Iterable[tuple[np.ndarray, float]],
+    table: np.ndarray,
+    expression_names,
+    code_names,
+    neutral: int = 0,
+    block: int = BLOCK,
+    radius: int = RADIUS,
+    ridge: float = RIDGE,
+    meta: dict | None = None,
+) -> EditHead:
+    """Fit from (maps (X, H, W) mm, one per expression of `table` (X, E), the person's age) pairs."""
+    table = np.asarray(table, np.float32)
+    keep = [e for e in range(len(table)) if e != neutral]
+    acc = None
+    for maps, age in identities:
+        maps = np.asarray(maps, np.float32)
+        if maps.shape[0] != len(table):
+            raise ShapeError(f"each identity needs {len(table)} maps (one per expression), got {maps.shape[0]}")
+        if acc is None:
+            acc = _Accumulator(maps.shape[-1], len(keep), block, radius)
+        x = maps[neutral]
+        acc.add(x, maps[keep] - x, float(age))
+    if acc is None or acc.identities < 2:
+        raise ShapeError("the edit head needs at least 2 identities")
+    meta = dict(meta or {}, identities=acc.identities, ridge=ridge)
+    names = [str(expression_names[e]) for e in keep]
+    return EditHead(acc.solve(ridge), table[keep], tuple(names), tuple(code_names), block, radius, meta)
+
+
+def stream_identities(corpus, count: int, workers: int = 1, seed: int | None = None, progress=None):
+    """(maps, age) of `count` fresh identities from the corpus' training stream (`model.stream`), in order."""
+    from .stream import GeneratorSettings, IdentityStream, stream_seed
+
+    settings = GeneratorSettings.of_corpus(corpus, stream_seed(corpus, seed))
+    with IdentityStream(settings, workers=workers) as s:
+        ahead = max(2 * workers, 1)
+        s.request(range(min(ahead, count)))
+        for i in range(count):
+            s.request(range(i, min(i + ahead + 1, count)))
+            item = s.get(i)
+            s.keep_only([])
+            if progress is not None:
+                progress(i + 1, count)
+            yield np.asarray(item["maps"], np.float32), float(item["ages"][0])
+
+
+def npy_identities(path, ages, progress=None):
+    """(maps, age) from a (N, X, H, W) array file (`scripts/model_bounds.py generate`) and the N ages."""
+    a = np.load(path, mmap_mode="r")
+    for i in range(a.shape[0]):
+        if progress is not None:
+            progress(i + 1, a.shape[0])
+        yield np.asarray(a[i], np.float32), float(ages[i])
