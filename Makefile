@@ -22,7 +22,7 @@ PY45 := $(VENV45)/bin/python
 STAMP45 := $(VENV45)/.installed
 BLENDER_TESTS := $(wildcard tests/test_blender_*.py) tests/test_extension_package.py
 
-.PHONY: venv venv45 build test test-blender45 demo facemodel corpus default-checkpoint clean lint bench-farm
+.PHONY: venv venv45 build test test-blender45 demo facemodel corpus default-checkpoint edit-head clean lint bench-farm
 
 venv: $(STAMP)
 
@@ -42,7 +42,7 @@ venv45: $(STAMP45)
 
 build: $(ZIP)
 
-$(ZIP): $(STAMP) $(SRC) sdvae_addon/checkpoints/default.safetensors
+$(ZIP): $(STAMP) $(SRC) $(wildcard sdvae_addon/checkpoints/*.safetensors)
 	$(PY) tools/build_extension.py --output-dir dist
 
 test: $(ZIP)
@@ -69,6 +69,12 @@ default-checkpoint: $(STAMP)
 	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --minutes 50 --stream --lr 3e-4
 	$(PY) -m sdvae_addon prior --run $(RUN) --data $(CORPUS)
 	$(PY) -m sdvae_addon export --run $(RUN) --name default --force
+
+# The shipped edit head (the local part of residual edits, model/edit_head.py): 1,000 fresh stream identities,
+# about 16 minutes of generation on 2 workers and 2 of fitting; independent of the checkpoint's weights.
+edit-head: $(STAMP)
+	$(PY) -m sdvae_addon edit-head --data $(CORPUS) --identities 1000 --workers 2 \
+		--out sdvae_addon/checkpoints/default.edit.safetensors
 
 lint: $(STAMP)
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .

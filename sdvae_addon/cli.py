@@ -496,7 +496,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_whole(0), default=1, metavar="N", help="generator processes (default 1)")
     p.add_argument("--stream-seed", type=int, metavar="S", help="the stream's seed (default 1000 + the corpus seed)")
     p.add_argument(
-        "--maps", metavar="NPY", help="identities generated before (`scripts/model_bounds.py generate`) instead"
+        "--targets",
+        choices=("expected", "captured"),
+        default="expected",
+        help="what each preset's change is learnt towards: the generator's expected map (default: the truth an "
+        "edit should reach) or the captured map as the corpus stores it",
+    )
+    p.add_argument(
+        "--sources",
+        choices=("both", "expected", "capture"),
+        default="both",
+        help="with --targets expected: learn from clean neutral maps, neutral captures, or both (default: an "
+        "edit then moves a clean map and a scan's alike)",
+    )
+    p.add_argument(
+        "--maps", metavar="NPY", help="captured identities generated before (`scripts/model_bounds.py generate`)"
     )
     p.set_defaults(func=_model("cmd_edit_head"))
 

@@ -275,9 +275,16 @@ def cmd_edit_head(args) -> int:
 
         n = int(np.load(args.maps, mmap_mode="r").shape[0])
         source = eh.npy_identities(args.maps, [identity_age(seed, i) for i in range(n)], bar)
-    else:
+    elif args.targets == "captured":
         source = eh.stream_identities(corpus, args.identities, args.workers, seed, bar)
-    meta = {"corpus": str(corpus.meta.get("generator", "")), "stream_seed": seed, "maps": bool(args.maps)}
+    else:
+        source = eh.expected_identities(corpus, args.identities, args.sources, args.workers, seed, bar)
+    meta = {
+        "corpus": str(corpus.meta.get("generator", "")),
+        "stream_seed": seed,
+        "targets": "captured" if args.maps else args.targets,
+        "sources": "capture" if args.maps or args.targets == "captured" else args.sources,
+    }
     head = eh.fit_edit_head(source, table, corpus.expression_names, corpus.code_names, meta=meta)
     path = head.save(args.out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {head.meta['identities']} identities)")

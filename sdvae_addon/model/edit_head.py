@@ -298,6 +298,51 @@ def stream_identities(corpus, count: int, workers: int = 1, seed: int | None = N
             yield np.asarray(item["maps"], np.float32), float(item["ages"][0])
 
 
+def _expected_identity(args) -> tuple[np.ndarray, np.ndarray, float]:
+    """One stream identity (in a worker after `synth._init_worker`): its expected maps at every preset expression
+    (no capture effects: the truth an edit should reach), its neutral capture, and its age."""
+    from ..corpus import synth
+
+    seed, index = args
+    gen, table = synth._WORKER["gen"], synth._WORKER["table"]
+    person = gen.identity(seed, index)
+    maps = np.stack([gen.render(person, code) for code in table])
+    return maps, gen.render(person, table[0], capture=0), person.age
+
+
+def expected_identities(corpus, count: int, sources: str = "both", workers: int = 1, seed=None, progress=None):
+    """(maps, age) of `count` fresh stream identities whose targets are the generator's EXPECTED maps at each preset;
+    the source (maps[0]) is the expected neutral map ("expected"), the neutral capture ("capture"), or one item of
+    each ("both": the head then learns to move clean maps and captured ones alike)."""
+    import multiprocessing as mp
+
+    from ..corpus import synth
+    from .stream import stream_seed
+
+    if sources not in ("expected", "capture", "both"):
+        raise ShapeError(f"sources must be 'expected', 'capture' or 'both', got {sources!r}")
+    seed = stream_seed(corpus, seed)
+    jobs = [(seed, i) for i in range(count)]
+    if workers > 0:
+        pool = mp.get_context("spawn").Pool(workers, synth._init_worker, (None, corpus.size))
+        results = pool.imap(_expected_identity, jobs)
+    else:
+        synth._init_worker(None, corpus.size)
+        pool, results = None, map(_expected_identity, jobs)
+    try:
+        for i, (maps, capture, age) in enumerate(results):
+            if sources in ("expected", "both"):
+                yield maps, age
+            if sources in ("capture", "both"):
+                yield np.concatenate([capture[None], maps[1:]]), age
+            if progress is not None:
+                progress(i + 1, count)
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+
+
 def npy_identities(path, ages, progress=None):
     """(maps, age) from a (N, X, H, W) array file (`scripts/model_bounds.py generate`) and the N ages."""
     a = np.load(path, mmap_mode="r")
