@@ -219,6 +219,43 @@ def test_real_clip_resumes_to_identical_outputs(clip, ict_model, tmp_path):
         track_video(clip, out, TrackConfig(frames=(150, 158), keyframes=2, video_mode=False), model=ict_model)
 
 
+def test_track_detail_step_writes_z_id_reused_by_a_rerun(clip, ict_model, tmp_path, monkeypatch):
+    """Frames 150-152, one keyframe, 2 LBFGS iterations: the detail step writes one z_id (128 values) and the
+    fitted age into identity.json and params.json (every frame's age), the eq. 15 energy lowered, the zero map's
+    and the fitted map's pair residuals in report.json; a rerun reads it back without fitting again;
+    `--no-detail` in the same folder leaves z_id null and the age at its default."""
+    from sdvae_addon.api import DetailModel
+    from sdvae_addon.cli import main
+    from sdvae_addon.fit import shading
+    from sdvae_addon.fit.photo import DEFAULT_AGE
+    from sdvae_addon.fit.video import TrackConfig, track_video
+
+    detail_model = DetailModel.load("default")
+    cfg = TrackConfig(frames=(150, 152), keyframes=1, video_mode=False, overlay=False, light=False,
+                      detail_keyframes=1, shading=shading.ShadingConfig(iterations=2))  # fmt: skip
+    out = tmp_path / "t"
+    r = track_video(clip, out, cfg, model=ict_model, detail_model=detail_model)
+    d = r["detail"]
+    assert d["z_id_fitted"] and len(d["keyframes"]) == 1 and r["time_s"]["detail_fit"] > 0
+    assert d["energy"][1] <= d["energy"][0] and d["pair_mse_zero"][0] > 0 and d["pair_mse_fit"][0] > 0
+    ident = json.loads((out / "identity.json").read_text())
+    params = json.loads((out / "params.json").read_text())
+    assert len(params["z_id"]) == detail_model.latent and params["z_id"] == ident["z_id"]
+    assert all(f["age_years"] == d["age_years"] == ident["detail"]["age_years"] for f in params["frames"])
+
+    def refit(*a, **k):
+        raise AssertionError("the detail step ran again")
+
+    monkeypatch.setattr(shading, "fit_shading_sdvae_frames", refit)
+    again = track_video(clip, out, cfg, model=ict_model, detail_model=detail_model)
+    assert json.loads((out / "params.json").read_text()) == params and again["resumed"]["detail_reused"]
+    assert main(["track", str(clip), "--out", str(out), "--frames", "150-152", "--keyframes", "1",
+                 "--no-video-mode", "--no-overlay", "--no-light", "--no-detail"]) == 0  # fmt: skip
+    off = json.loads((out / "params.json").read_text())
+    assert off["z_id"] is None and all(f["age_years"] == DEFAULT_AGE for f in off["frames"])
+    assert off["frames"] == [dict(f, age_years=DEFAULT_AGE) for f in params["frames"]]
+
+
 def test_track_command_reports_bad_input(tmp_path, capsys):
     from sdvae_addon.cli import main
     from sdvae_addon.fit.image_commands import _ranges

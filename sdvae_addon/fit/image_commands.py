@@ -76,13 +76,21 @@ def cmd_track(args) -> int:
 
     cfg = TrackConfig(frames=parse_frames(args.frames) if args.frames else None, keyframes=args.keyframes,
                       focal_mm=args.focal_mm, age_years=args.age, video_mode=args.video_mode,
-                      overlay=args.overlay, light=args.light, mediapipe_model=args.mediapipe_model)  # fmt: skip
+                      overlay=args.overlay, light=args.light, mediapipe_model=args.mediapipe_model,
+                      detail=args.detail, detail_keyframes=args.detail_keyframes)  # fmt: skip
     r = track_video(args.video, args.out, cfg, progress=EtaPrinter())
     lm = r["landmark_rmse_px"]
     missing = r["frames_without_face"]
     print(f"{r['frames_with_face']}/{r['frames_tracked']} frames with a face; landmark RMSE median "
           f"{lm['median']:.2f} px (p90 {lm['p90']:.2f}); {r['seconds_per_frame_after_identity']:.3f} s a frame "
           f"after the identity fit (target {r['target_s_per_frame']} s)", file=sys.stderr)  # fmt: skip
+    d = r["detail"]
+    if "warning" in d:
+        print(f"warning: {d['warning']}", file=sys.stderr)
+    elif "pair_mse_zero" in d:
+        pairs = ", ".join(f"{z:.3g} -> {f:.3g}" for z, f in zip(d["pair_mse_zero"], d["pair_mse_fit"], strict=True))
+        print(f"detail (eq. 15) on keyframes {d['keyframes']}: pair residual MSE (zero map -> fitted) {pairs}, "
+              f"age {d['age_years']:.0f}", file=sys.stderr)  # fmt: skip
     if missing:
         print(f"warning: no face on {len(missing)} frames ({_ranges(missing)}): interpolated between faces, held "
               "before the first and after the last", file=sys.stderr)  # fmt: skip
@@ -121,7 +129,8 @@ def add_parsers(sub, whole) -> None:
         "track",
         help="track a video: one identity, per-frame pose and expression (paper §4.2), resumable",
         description="Read the frames in order, find MediaPipe's landmarks and blendshape scores on each, fit one "
-        "identity jointly on a few near-frontal, well-lit keyframes, then each frame's pose and expression "
+        "identity jointly on a few near-frontal, well-lit keyframes (and the detail model's identity code and age "
+        "from shading on the best of them), then each frame's pose and expression "
         "(started from the previous frame), One-Euro filtered; frames without a face are interpolated. Writes "
         "OUT/params.json (per frame), identity.json, overlay.mp4 and report.json (timings per stage). A rerun "
         "with the same arguments continues where a killed run stopped.",
@@ -141,6 +150,11 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--overlay", action=argparse.BooleanOptionalAction, default=True, help="write overlay.mp4")
     p.add_argument("--light", action=argparse.BooleanOptionalAction, default=True,
                    help="each frame's 2nd-order SH light (params.json `sh`)")  # fmt: skip
+    p.add_argument("--detail", action=argparse.BooleanOptionalAction, default=True,
+                   help="the detail model's identity code (params.json `z_id`) and age (unless --age) from shading "
+                   "on the best keyframes; --no-detail leaves z_id null")  # fmt: skip
+    p.add_argument("--detail-keyframes", type=whole(1), default=2, metavar="N",
+                   help="keyframes the detail step is fitted on jointly (each ~5 s)")  # fmt: skip
     p.add_argument("--mediapipe-model", metavar="FILE", help="face_landmarker.task (default: the installed one)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_track)

@@ -171,27 +171,30 @@ def energy_terms(problem: ShadingProblem, map_mm):
     return (_Energy(problem, map_mm.dtype).residuals(map_mm) ** 2).sum()
 
 
-def _fit(problem: ShadingProblem, decode, code0, prior, age0_years: float, config: ShadingConfig):
+def _fit(terms, code0, prior, age0_years: float, config: ShadingConfig) -> list[ShadingFit]:
+    """One code (and age) for `terms`, (problem, decode) pairs (a decode: (code, normalised age) -> (1, 1, H, W)
+    map in mm): their data terms, each scaled by its own σ² and pair count, add up against one prior. A ShadingFit
+    per term: its map, the shared code and age, its own pair statistics (energy, evaluations and seconds shared)."""
     import time
 
     import torch
 
     t0 = time.perf_counter()
-    if len(problem.pairs) < MIN_PAIRS:
-        raise FitError(f"only {len(problem.pairs)} visible, lit vertex pairs on the face (need {MIN_PAIRS}) for the "
-                       "detail step: use a larger, frontal, evenly lit photo")  # fmt: skip
-    en = _Energy(problem)
-    pairs = len(problem.pairs)
+    for problem, _ in terms:
+        if len(problem.pairs) < MIN_PAIRS:
+            raise FitError(f"only {len(problem.pairs)} visible, lit vertex pairs on the face (need {MIN_PAIRS}) "
+                           "for the detail step: use a larger, frontal, evenly lit photo")  # fmt: skip
+    ens = [_Energy(problem) for problem, _ in terms]
     with torch.no_grad():
-        zero = torch.zeros_like(decode(code0, torch.tensor([0.0]))[0, 0])
-        sigma2 = float((en.residuals(zero) ** 2).mean()) + 1e-12
-    scale = config.effective_pairs / (2 * sigma2 * pairs * 3)
+        zero = torch.zeros_like(terms[0][1](code0, torch.tensor([0.0]))[0, 0])
+        sigma2 = [float((en.residuals(zero) ** 2).mean()) + 1e-12 for en in ens]
+    scales = [config.effective_pairs / (2 * s2 * len(en.p.pairs) * 3) for s2, en in zip(sigma2, ens, strict=True)]
 
     def energy(code, a):
-        g = decode(code, a)[0, 0]
-        data = (en.residuals(g) ** 2).sum() * scale
+        maps = [decode(code, a)[0, 0] for _, decode in terms]
+        data = sum((en.residuals(g) ** 2).sum() * s for en, g, s in zip(ens, maps, scales, strict=True))
         box = (torch.relu(a.abs() - 1.0) ** 2).sum() * 1e3
-        return data - prior(code) + box, data, g
+        return data - prior(code) + box, data, maps
 
     code = code0.clone().requires_grad_(True)
     a = torch.tensor([float(normalise_age(age0_years))], requires_grad=config.fit_age)
@@ -211,31 +214,42 @@ def _fit(problem: ShadingProblem, decode, code0, prior, age0_years: float, confi
     opt.step(closure)
     with torch.no_grad():
         a.clamp_(-1.0, 1.0)
-        e, d, g = energy(code, a)
-        zero_e = float((en.residuals(zero) ** 2).mean())
-        fit_e = float((en.residuals(g) ** 2).mean())
+        e, d, maps = energy(code, a)
+        pair_mse = [(float((en.residuals(zero) ** 2).mean()), float((en.residuals(g) ** 2).mean()))
+                    for en, g in zip(ens, maps, strict=True)]  # fmt: skip
     age = _unnormalise(float(a.detach()))
-    stats = {"pairs": int(len(problem.pairs)), "sigma": float(np.sqrt(sigma2)), "energy": [float(e0), float(e)],
-             "data": [float(d0), float(d)], "pair_mse_zero": zero_e, "pair_mse_fit": fit_e,
-             "evaluations": calls[0], "seconds": time.perf_counter() - t0}  # fmt: skip
-    return ShadingFit(g.numpy().astype(np.float32), code.detach()[0].numpy().copy(), age, stats)
+    z = code.detach()[0].numpy().copy()
+    seconds = time.perf_counter() - t0
+    return [ShadingFit(g.numpy().astype(np.float32), z, age,
+                       {"pairs": int(len(en.p.pairs)), "sigma": float(np.sqrt(s2)), "energy": [float(e0), float(e)],
+                        "data": [float(d0), float(d)], "pair_mse_zero": mz, "pair_mse_fit": mf,
+                        "evaluations": calls[0], "seconds": seconds})
+            for en, g, s2, (mz, mf) in zip(ens, maps, sigma2, pair_mse, strict=True)]  # fmt: skip
 
 
 def fit_shading_sdvae(problem: ShadingProblem, detail_model, expression: np.ndarray, age_years: float,
                       config: ShadingConfig = ShadingConfig()) -> ShadingFit:  # fmt: skip
     """z_id (and age, `config.fit_age`) of a `DetailModel` by eq. 15, the expression code fixed to the large-scale
     fit's (E,) in [0, 1]; the code starts at the prior's most likely component mean (0 without a prior)."""
+    return fit_shading_sdvae_frames([problem], detail_model, [expression], age_years, config)[0]
+
+
+def fit_shading_sdvae_frames(problems, detail_model, expressions, age_years: float,
+                             config: ShadingConfig = ShadingConfig()) -> list[ShadingFit]:  # fmt: skip
+    """One z_id (and age) for several pictures of one face (a video's keyframes): eq. 15 summed over the
+    `problems`, each decoded with its own (E,) expression in [0, 1]; a ShadingFit per problem (its own map)."""
     import torch
 
     net, prior = detail_model.net, detail_model.prior
-    c = torch.as_tensor(np.clip(expression, 0, 1), dtype=torch.float32)[None]
+    cs = [torch.as_tensor(np.clip(e, 0, 1), dtype=torch.float32)[None] for e in expressions]
     if prior is not None:
         z0 = torch.tensor(np.array(prior.means[int(np.argmax(prior.weights))]), dtype=torch.float32)[None]
         log_p = lambda z: prior.log_prob(z).sum()  # noqa: E731
     else:
         z0 = torch.zeros(1, detail_model.latent)
         log_p = lambda z: -0.5 * (z**2).sum()  # noqa: E731
-    return _fit(problem, lambda z, a: net.decode(z, c, a), z0, log_p, age_years, config)
+    terms = [(p, lambda z, a, c=c: net.decode(z, c, a)) for p, c in zip(problems, cs, strict=True)]
+    return _fit(terms, z0, log_p, age_years, config)
 
 
 def fit_shading_pca(problem: ShadingProblem, pca, train_maps: int,
@@ -256,7 +270,8 @@ def fit_shading_pca(problem: ShadingProblem, pca, train_maps: int,
         return flat.reshape(1, 1, h, w)
 
     cfg = dataclasses.replace(config, fit_age=False)
-    return _fit(problem, decode, torch.zeros(1, pca.latent), lambda c: -0.5 * (c**2 * inv_var).sum(), 40.0, cfg)
+    log_p = lambda c: -0.5 * (c**2 * inv_var).sum()  # noqa: E731
+    return _fit([(problem, decode)], torch.zeros(1, pca.latent), log_p, 40.0, cfg)[0]
 
 
 def vertex_residuals(problem: ShadingProblem, map_mm: np.ndarray) -> np.ndarray:

@@ -2,7 +2,10 @@
 
 Stages, each resumable: (1) landmarks: frames read in order with OpenCV, MediaPipe's points and blendshape scores
 per frame (one landmarker for the clip, VIDEO mode), appended to landmarks.jsonl; (2) identity: keyframes chosen
-(near-frontal, well lit, spread out) and one identity fitted jointly on them, identity.json; (3) frames: pose and
+(near-frontal, well lit, spread out) and one identity fitted jointly on them, identity.json; (2b) detail: the
+detail model's identity code z_id (and age) by the photo fit's shading step (`shading.py`, paper eq. 15) jointly on
+the best `detail_keyframes` of them, each with its own pose, expression and light, stored in identity.json; (3)
+frames: pose and
 expression per frame with the identity fixed, each frame started from the last, appended to fits.jsonl; then
 (4) the One-Euro filter over the parameters, frames without a face bridged; (5) one more pass over the frames
 for each frame's SH light and overlay.mp4 (`video_overlay.py`); params.json and report.json written
@@ -28,6 +31,7 @@ import numpy as np
 from ..errors import InputFileError, LandmarkError, MissingDependencyError, ShapeError
 from ..paths import atomic_write_text, sha256_file
 from .image_fit import Camera
+from .shading import ShadingConfig
 from .video_fit import (
     FRAME_ITERATIONS,
     POSE_DIMS,
@@ -67,11 +71,16 @@ class TrackConfig:
     overlay: bool = True
     light: bool = True  # per-frame SH light (in the pass that writes the overlay)
     mediapipe_model: str | None = None
+    detail: bool = True  # the detail model's z_id (and age, unless age_years) from shading on the keyframes
+    detail_keyframes: int = 2  # the best keyframes the detail step is fitted on jointly (each ~5 s of CPU)
+    shading: ShadingConfig = ShadingConfig()
 
     def inputs(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("overlay")
         d.pop("light")  # both only change the last pass, which every run redoes
+        for k in ("detail", "detail_keyframes", "shading"):  # the detail stage keys its own result (_detail_key)
+            d.pop(k)
         d.pop("mediapipe_model")  # where it lies does not matter; its bytes are hashed by the caller
         return d
 
@@ -302,6 +311,78 @@ def _identity_stage(model, camera, records, config, paths, key) -> dict:
     return saved
 
 
+def _detail_key(key: str, config: TrackConfig) -> str:
+    from ..farm.manifest import inputs_hash
+
+    return inputs_hash(track=key, keyframes=config.detail_keyframes, shading=dataclasses.asdict(config.shading))
+
+
+def _detail_stage(info, model, camera, records, identity, config, paths, key, stats,
+                  detail_model=None) -> dict | None:  # fmt: skip
+    """z_id (and age, unless config.age_years) fitted once for the clip by the photo fit's detail step (eq. 15)
+    jointly on the best config.detail_keyframes keyframes, each posed by its identity-fit pose and expression and
+    lit by its own `fit_lighting`; stored in identity.json (`z_id`, `detail`) atomically, reused by a rerun. None
+    when switched off; a dict with `z_id` None and a `warning` when too little of the face is usable."""
+    if not config.detail:
+        return None
+    dkey = _detail_key(key, config)
+    saved = identity.get("detail")
+    if saved is not None and saved.get("inputs") == dkey:
+        stats["detail_reused"] = True
+        return saved
+    from scipy.spatial.transform import Rotation
+
+    from ..errors import FitError
+    from .image_light import fit_lighting
+    from .photo import face_vertices
+    from .shading import build_problem, fit_shading_sdvae_frames
+
+    t_stage = time.perf_counter()
+    by_frame = {r["frame"]: r for r in records}
+    keys = list(identity["keyframes"])
+    score = [by_frame[f]["asymmetry"] + by_frame[f]["light"] for f in keys]  # choose_keyframes' score
+    best = sorted(np.argsort(score, kind="stable")[: max(1, config.detail_keyframes)].tolist())
+    cfg = dataclasses.replace(config.shading, fit_age=config.shading.fit_age and config.age_years is None)
+    ident = np.asarray(identity["identity"], np.float32)
+    age0 = float(identity["age_years"])
+    times: dict[str, float] = {}
+    problems, expressions = [], []
+    t0 = time.perf_counter()
+    for k in best:
+        p = np.asarray(identity["keyframe_params"][k], np.float64)
+        _, rgb = next(iter_frames(info.path, keys[k], keys[k]))
+        v = np.asarray(model.vertices(ident, p[POSE_DIMS:].astype(np.float32)), np.float64)
+        verts = v @ Rotation.from_rotvec(p[:3]).as_matrix().T + p[3:6]  # as photo.posed_vertices
+        lighting = fit_lighting(verts, model.topology.triangles(), rgb, camera, face_vertices(model))
+        problems.append(build_problem(model, verts, lighting, rgb, camera, cfg))
+        expressions.append(p[POSE_DIMS:])
+    times["problems"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if detail_model is None:
+        from ..api import DetailModel
+
+        detail_model = DetailModel.load("default")
+    times["load_detail_model"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    detail: dict = {"inputs": dkey, "keyframes": [keys[k] for k in best], "age_fitted": cfg.fit_age}
+    try:
+        fits = fit_shading_sdvae_frames(problems, detail_model, expressions, age0, cfg)
+    except FitError as e:  # the large-scale track stands; Blender draws a code from the prior
+        detail.update(z_id=None, age_years=age0, warning=f"no detail fit: {e}")
+    else:
+        detail.update(z_id=fits[0].code.tolist(), age_years=fits[0].age_years,
+                      pairs=[f.stats["pairs"] for f in fits], evaluations=fits[0].stats["evaluations"],
+                      energy=fits[0].stats["energy"],
+                      pair_mse_zero=[f.stats["pair_mse_zero"] for f in fits],
+                      pair_mse_fit=[f.stats["pair_mse_fit"] for f in fits],
+                      map_rms_mm=[float(np.sqrt(np.mean(f.map_mm**2))) for f in fits])  # fmt: skip
+    times["fit"] = time.perf_counter() - t0
+    detail["seconds"] = dict(times, total=time.perf_counter() - t_stage)
+    identity.update(z_id=detail["z_id"], detail=detail)
+    atomic_write_text(paths["identity"], json.dumps(identity, indent=1))
+    return detail
+
+
 def _fit_stage(model, camera, records, identity, config, paths, progress, stats) -> list[dict]:
     fits = read_records(paths["fits"])
     stats["fits_reused"] = len(fits)
@@ -340,8 +421,9 @@ def _fit_frames(fitter, todo, fits, prev, keys, key_params, total, paths, progre
 
 
 def track_video(video: str | os.PathLike, out_dir: str | os.PathLike, config: TrackConfig = TrackConfig(),
-                model=None, progress: Progress | None = None) -> dict:  # fmt: skip
-    """Track a video into `out_dir` (resuming what a previous run there left); returns the report."""
+                model=None, progress: Progress | None = None, detail_model=None) -> dict:  # fmt: skip
+    """Track a video into `out_dir` (resuming what a previous run there left); returns the report.
+    `detail_model`: an api.DetailModel for the detail step (None: the shipped one, loaded when needed)."""
     from ..facemodel.ict import load_ict
     from .mediapipe_model import locate_face_landmarker
 
@@ -374,6 +456,7 @@ def track_video(video: str | os.PathLike, out_dir: str | os.PathLike, config: Tr
     if not any(r["found"] for r in records):
         raise LandmarkError(f"no face found on frames {first}-{last} of {info.path}")
     identity = _identity_stage(model, camera, records, config, paths, key)
+    detail = _detail_stage(info, model, camera, records, identity, config, paths, key, stats, detail_model)
     fits = _fit_stage(model, camera, records, identity, config, paths, progress, stats)
     t0 = time.perf_counter()
     result = smooth_and_bridge(model, camera, records, fits, identity, config)
@@ -386,8 +469,10 @@ def track_video(video: str | os.PathLike, out_dir: str | os.PathLike, config: Tr
                                   paths["overlay"] if config.overlay else None, config.light)  # fmt: skip
         result["sh"], stats["light_per_frame"] = sh, _median(light_s)
         stats["light_overlay_stage_s"] = time.perf_counter() - t0
-    atomic_write_text(paths["params"], json.dumps(params_dict(result, identity, camera, info, model), indent=1))
-    report = make_report(info, first, last, records, fits, identity, result, stats, time.perf_counter() - t_start)
+    params = params_dict(result, identity, camera, info, model, detail)
+    atomic_write_text(paths["params"], json.dumps(params, indent=1))
+    report = make_report(info, first, last, records, fits, identity, result, stats, time.perf_counter() - t_start,
+                         detail)  # fmt: skip
     atomic_write_text(paths["report"], json.dumps(report, indent=1))
     return report
 
@@ -417,15 +502,27 @@ def smooth_and_bridge(model, camera, records, fits, identity, config) -> dict:
     return {"frames": frames, "times_s": times, "found": found, "raw": raw, "params": params, "rmse_px": rmse}
 
 
-def params_dict(result, identity, camera, info, model) -> dict:
+def _detail_report(detail: dict | None) -> dict:
+    """report.json's `detail`: the keyframes, the fitted age, the pair residual (MSE, linear colour) of the
+    zero map and of the fitted one on each keyframe, the stage's seconds (when it ran, not when reused)."""
+    if detail is None:
+        return {"skipped": "--no-detail: no z_id (Blender draws one from the prior)"}
+    keep = ("keyframes", "age_years", "age_fitted", "pairs", "pair_mse_zero", "pair_mse_fit", "map_rms_mm",
+            "energy", "evaluations", "seconds", "warning")  # fmt: skip
+    return {"z_id_fitted": detail["z_id"] is not None, **{k: detail[k] for k in keep if k in detail}}
+
+
+def params_dict(result, identity, camera, info, model, detail: dict | None = None) -> dict:
     p = result["params"]
+    age = identity["age_years"] if detail is None else detail["age_years"]
     return {
         "format": FORMAT,
         "video": info.path,
         "fps": info.fps,
         "camera": camera.as_dict(),
         "identity": identity["identity"],
-        "age_years": identity["age_years"],
+        "z_id": None if detail is None else detail["z_id"],  # the detail model's identity code (bridge/photo_fit)
+        "age_years": age,
         "expression_names": list(model.expression_names),
         "frames": [
             {
@@ -435,7 +532,7 @@ def params_dict(result, identity, camera, info, model) -> dict:
                 "axis_angle_rad": p[i, :3].tolist(),
                 "translation_cm": p[i, 3:6].tolist(),
                 "expression": p[i, POSE_DIMS:].tolist(),
-                "age_years": identity["age_years"],
+                "age_years": age,
                 "landmark_rmse_px": None if not np.isfinite(result["rmse_px"][i]) else float(result["rmse_px"][i]),
                 "sh": None if result.get("sh") is None else result["sh"][i].tolist(),
             }
@@ -452,7 +549,7 @@ def _median(values) -> float | None:
     return float(np.median(v)) if v else None
 
 
-def make_report(info, first, last, records, fits, identity, result, stats, total_s) -> dict:
+def make_report(info, first, last, records, fits, identity, result, stats, total_s, detail=None) -> dict:
     found = result["found"]
     rm = result["rmse_px"][found]
     raw_rmse = [f.get("rmse_px") for f in fits if f["found"]]
@@ -475,7 +572,10 @@ def make_report(info, first, last, records, fits, identity, result, stats, total
         "seconds_per_frame_median": dict(per, light_and_overlay_pass=None if overlay is None else overlay / n),
         "seconds_per_frame_after_identity": per_frame,
         "target_s_per_frame": TARGET_S_PER_FRAME, "within_target": per_frame <= TARGET_S_PER_FRAME,
-        "time_s": {"identity_fit": identity["seconds"], **{k: v for k, v in stats.items() if k.endswith("_s")},
+        "detail": _detail_report(detail),
+        "time_s": {"identity_fit": identity["seconds"],
+                   **({} if detail is None else {"detail_fit": detail["seconds"]["total"]}),
+                   **{k: v for k, v in stats.items() if k.endswith("_s")},
                    "this_run_total": total_s},
         "resumed": {k: v for k, v in stats.items() if k.endswith(("resumed_at", "reused"))},
     }  # fmt: skip
