@@ -365,6 +365,10 @@ def _detail_stage(info, model, camera, records, identity, config, paths, key, st
     times["load_detail_model"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     detail: dict = {"inputs": dkey, "keyframes": [keys[k] for k in best], "age_fitted": cfg.fit_age}
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # deterministic sums: a resumed track equals an uninterrupted one (2 threads differ)
     try:
         fits = fit_shading_sdvae_frames(problems, detail_model, expressions, age0, cfg)
     except FitError as e:  # the large-scale track stands; Blender draws a code from the prior
@@ -376,6 +380,8 @@ def _detail_stage(info, model, camera, records, identity, config, paths, key, st
                       pair_mse_zero=[f.stats["pair_mse_zero"] for f in fits],
                       pair_mse_fit=[f.stats["pair_mse_fit"] for f in fits],
                       map_rms_mm=[float(np.sqrt(np.mean(f.map_mm**2))) for f in fits])  # fmt: skip
+    finally:
+        torch.set_num_threads(threads)
     times["fit"] = time.perf_counter() - t0
     detail["seconds"] = dict(times, total=time.perf_counter() - t_stage)
     identity.update(z_id=detail["z_id"], detail=detail)
