@@ -195,7 +195,8 @@ def test_sidebar_offers_fit_image_and_track_video(clean_scene):
 
 def test_track_video_tracks_a_clip_in_blender(clean_scene, addon, ict_model, tmp_path):
     """The operator's own track (MediaPipe and the fits in Blender's process) of frames 150-153 of the real clip:
-    the face keyed on scene frames 1-4, the clip as background, the track folder holding params.json."""
+    the face keyed on scene frames 1-4, the clip as background, the track folder holding params.json; the face's
+    identity code is the track's fitted z_id and its age the fitted one."""
     pytest.importorskip("mediapipe")
     if not CLIP.is_file():
         pytest.skip(f"{CLIP} not available")
@@ -214,6 +215,9 @@ def test_track_video_tracks_a_clip_in_blender(clean_scene, addon, ict_model, tmp
     np.testing.assert_allclose([k.co[1] for k in jaw.keyframe_points], want, atol=1e-6)
     bg = scene.camera.data.background_images[0]
     assert bg.source == "MOVIE_CLIP" and bg.clip.frame_start == 1 - 150
+    assert track["z_id"] is not None
+    np.testing.assert_allclose(addon.bridge.live.identity_code(ob), track["z_id"], atol=1e-6)
+    assert ob.sdvae.age_years == pytest.approx(track["frames"][0]["age_years"], abs=1e-3)
 
 
 def test_track_video_job_cancelled_adds_nothing_and_keeps_the_frames(clean_scene, addon, ict_model, tmp_path):
