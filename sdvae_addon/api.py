@@ -119,13 +119,15 @@ class DetailModel:
         target_age_years: float | np.ndarray = 30.0,
         mode: str = "residual",
         local: bool = True,
+        denoise: bool = False,
     ) -> np.ndarray:
         """A map (H, W) or maps (B, H, W) in mm moved to a target expression and age.
 
         "residual" (default; for maps from a file, scan or fit): source + G(z, target) - G(z, source), plus the
         edit head's change of the source itself when the checkpoint has one and `local` (its own furrows deepened
         and its capture noise taken out, per expression): the map keeps its own detail and gains the model's
-        change; at the source state it comes back exactly. "direct":
+        change; at the source state it comes back exactly (unless `denoise`: the head also takes out what it reads
+        as the source's capture noise, at every state; for scans and fits, not clean maps). "direct":
         G(z, target). `z_id` None: the maps' own codes (encoded). Expressions as in `decode`; the source state is
         what the map shows (neutral and 30 years unless given)."""
         from .runtime import EDIT_MODES, residual_edit
@@ -151,7 +153,7 @@ class DetailModel:
         source[same] = target[same]  # at the source state the edit is the map itself, whatever the batch order
         out = residual_edit(x, target, source)
         if local and self.edit_head is not None:
-            out += self.edit_head.change(x, codes[0], codes[1], ages[0])
+            out += self.edit_head.change(x, codes[0], codes[1], ages[0], denoise=denoise)
         return out[0] if single else out
 
     def sample(self, n: int = 1, seed: int = 0) -> np.ndarray:

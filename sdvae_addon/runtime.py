@@ -297,6 +297,7 @@ class DetailRuntime:
         target_age_years: float,
         mode: str = "residual",
         local: bool = True,
+        denoise: bool = False,
     ) -> np.ndarray:
         """A map at a new expression and age: (H, W) float32 mm.
 
@@ -304,8 +305,9 @@ class DetailRuntime:
         head's change of the source itself (when the checkpoint has one and `local`: the person's own furrows
         deepened, the capture's noise taken out, per expression; `model/edit_head.py`), which keeps the map's own
         detail and returns it exactly at its source state; "direct": G(z, target), what the model makes of the
-        identity code alone. `z` None: the source map's own code (encoded). Both decodings come through the
-        cache, so an animation decodes the source state once."""
+        identity code alone. `denoise` (residual, with a head): also take out what the head reads as the source's
+        capture noise, at every state (for scans and fits, not clean maps). `z` None: the source map's own code
+        (encoded). Both decodings come through the cache, so an animation decodes the source state once."""
         if mode not in EDIT_MODES:
             raise ShapeError(f"edit mode must be one of {EDIT_MODES}, got {mode!r}")
         x = np.asarray(source_map_mm, np.float32)
@@ -324,7 +326,7 @@ class DetailRuntime:
         out = residual_edit(x, target, self.decode(z, source_code, source_age_years))
         head = self.edit_head if local else None
         if head is not None:
-            out += head.change(x, source_code, target_code, source_age_years)
+            out += head.change(x, source_code, target_code, source_age_years, denoise=denoise)
         return out
 
     # ------------------------------------------------------------------------------------------------------ encode

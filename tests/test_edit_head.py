@@ -24,12 +24,14 @@ def _presets(p: int = 3) -> np.ndarray:
 
 
 def _toy_identities(n: int, gains: np.ndarray, seed: int = 0, noise: float = 0.0):
-    """Neutral maps of white texture; preset p's map = neutral · (1 + gain_p(texel)) + noise: a known local edit."""
+    """(source, targets, age): white texture x; preset p's target = x · (1 + gain_p); the neutral target x. With
+    `noise`, the source is a "capture": x plus white noise of that σ (the targets stay clean)."""
     rng = np.random.default_rng(seed)
     for _ in range(n):
         x = rng.normal(0, 0.05, (SIZE, SIZE)).astype(np.float32)
-        maps = [x] + [x * (1 + g) + rng.normal(0, noise, x.shape).astype(np.float32) for g in gains]
-        yield np.stack(maps), float(rng.uniform(20, 60))
+        targets = np.stack([x] + [x * (1 + g) for g in gains])
+        source = x + rng.normal(0, noise, x.shape).astype(np.float32) if noise else x
+        yield source, targets, float(rng.uniform(20, 60))
 
 
 def test_preset_weights_read_codes_as_presets():
@@ -43,22 +45,48 @@ def test_fit_recovers_a_known_local_gain_and_is_zero_at_the_source_state():
     table = _presets()
     yy, xx = np.mgrid[:SIZE, :SIZE] / SIZE
     gains = np.stack([0.8 * xx, 0.5 * yy, np.full((SIZE, SIZE), -0.3)]).astype(np.float32)  # smooth in space
-    head = eh.fit_edit_head(_toy_identities(300, gains, noise=0.002), table, ["n", "a", "b", "c"], tuple("abcdef"))
-    assert head.weights.shape == (3, SIZE // eh.BLOCK, SIZE // eh.BLOCK, 20) and head.preset_names == ("a", "b", "c")
-    (x, *_), age = next(_toy_identities(1, gains, seed=99))
+    names, codes = ["n", "a", "b", "c"], tuple("abcdef")
+    head = eh.fit_edit_head(_toy_identities(300, gains), table, names, codes)
+    assert head.weights.shape == (4, SIZE // eh.BLOCK, SIZE // eh.BLOCK, 20) and head.preset_names == tuple(names)
+    source, targets, age = next(_toy_identities(1, gains, seed=99))
     for p in range(3):
-        got = head.change(x, table[0], table[p + 1], age)
-        want = x * gains[p]
+        got = head.change(source, table[0], table[p + 1], age)
+        want = targets[p + 1] - source
         # measured: 2-5 % of the change's RMS (the gains vary inside a block; bilinear weights between centres)
         assert np.sqrt(((got - want)[2:-2, 2:-2] ** 2).mean()) < 0.1 * np.sqrt((want**2).mean())
-    np.testing.assert_array_equal(head.change(x, table[2], table[2], age), 0.0)
+    np.testing.assert_array_equal(head.change(source, table[2], table[2], age), 0.0)
     # a half-strength expression, and a move between two presets, are the linear blends
-    half = head.change(x, table[0], 0.5 * table[1], age)
-    np.testing.assert_allclose(half, 0.5 * head.change(x, table[0], table[1], age), atol=1e-5)
-    between = head.change(x, table[1], table[3], age)
-    np.testing.assert_allclose(
-        between, head.change(x, table[0], table[3], age) - head.change(x, table[0], table[1], age), atol=1e-5
+    full = head.change(source, table[0], table[1], age)
+    np.testing.assert_allclose(head.change(source, table[0], 0.5 * table[1], age), 0.5 * full, atol=1e-5)
+    between = head.change(source, table[1], table[3], age)
+    np.testing.assert_allclose(between, head.change(source, table[0], table[3], age) - full, atol=1e-5)
+
+
+def test_capture_noise_is_learnt_apart_from_the_structure():
+    """Learnt from clean sources and noisy captures alike, the structure moves both the same way; `denoise` takes a
+    capture's noise out (here it is white, so the 3 × 3 neighbourhood can only shrink it: Wiener-like)."""
+    table = _presets()
+    gains = np.full((3, SIZE, SIZE), 0.5, np.float32)
+    both = (
+        item
+        for k in range(300)
+        for item in (next(_toy_identities(1, gains, k)), next(_toy_identities(1, gains, k, 0.05)))
     )
+    head = eh.fit_edit_head(both, table, ["n", "a", "b", "c"], tuple("abcdef"))
+    clean, targets, age = next(_toy_identities(1, gains, seed=7))
+    noisy, _, _ = next(_toy_identities(1, gains, seed=7, noise=0.05))
+    want = targets[1] - clean  # 0.5 x
+    got_clean = head.change(clean, table[0], table[1], age)
+    # the head cannot tell a clean map from a capture here, so its structure is a compromise between the two
+    # (measured: the clean map's change captured 0.65, its error 0.35 of the change's RMS)
+    captured = float((got_clean * want).sum() / (want**2).sum())
+    assert 0.6 < captured < 1.0 and np.sqrt(((got_clean - want) ** 2).mean()) < 0.45 * np.sqrt((want**2).mean())
+    # the source state stays the map itself unless asked to denoise
+    np.testing.assert_array_equal(head.change(noisy, table[0], table[0], age), 0.0)
+    rms = lambda a: float(np.sqrt((a**2).mean()))  # noqa: E731
+    denoised = noisy + head.change(noisy, table[0], table[0], age, denoise=True)
+    # measured: the error to the clean map falls from 0.050 to 0.036 (a Wiener shrink of white noise at SNR 1)
+    assert rms(denoised - clean) < 0.8 * rms(noisy - clean)
 
 
 def test_files_round_trip_and_bad_files_say_so(tmp_path):
@@ -92,7 +120,8 @@ def test_residual_edits_add_the_head_beside_a_checkpoint(tmp_path):
     table = np.zeros((3, e), np.float32)
     table[1, :4] = 1.0
     table[2, 10:12] = 0.7
-    ids = ((rng.normal(0, 0.05, (3, info.size, info.size)).astype(np.float32), 40.0) for _ in range(3))
+    maps = [rng.normal(0, 0.05, (3, info.size, info.size)).astype(np.float32) for _ in range(3)]
+    ids = ((m[0], m, 40.0) for m in maps)
     head = eh.fit_edit_head(ids, table, ["neutral", "one", "two"], info.expression_names)
     head = eh.EditHead.load(head.save(eh.head_path(ckpt)))  # as stored (float16 weights)
     rt = DetailRuntime(read_info(ckpt), backend="torch")

@@ -14,10 +14,14 @@ have. For each preset expression p of the corpus and each block of B × B texels
 
 fitted in closed form: ridge regression, the normal equations of every texel of a block pooled, over freshly
 generated identities (the training stream's generator and seed, never a corpus identity), predicting each preset's
-captured map minus the neutral capture from the neutral capture. The weights are interpolated bilinearly between
-block centres when applied. An arbitrary expression code is read as non-negative weights α of the presets' codes
-(c ≈ Σ_p α_p c_p, projected gradient), so H(x; s, t, a) = Σ_p (α_p(t) − α_p(s)) Δ_p(x, a): zero at the source state,
-linear between presets. Age edits at one expression get no H (the stream renders each person at one age).
+expected map (the truth an edit should reach) minus the neutral source, from clean neutral maps and from neutral
+captures alike (`edit-head --sources both`). The neutral preset's own "change" is then what a source's capture
+noise is (D); the others' are structure plus D, and the structure is Δ_p − D. The weights are interpolated
+bilinearly between block centres when applied. An arbitrary expression code is read as non-negative weights α of
+the presets' codes (c ≈ Σ_p α_p c_p, projected gradient), so H(x; s, t, a) = Σ_p (α_p(t) − α_p(s)) (Δ_p − D)(x, a):
+zero at the source state, linear between presets; `denoise` adds D(x) at every state (for scans and fits, whose
+capture noise the truth does not have). Age edits at one expression get no H (the generator's stream renders each
+person at one age).
 
 Numpy only (the runtime imports it in stock Blender); fitting draws identities through `model.stream`.
 """
@@ -109,21 +113,29 @@ def preset_weights(codes: np.ndarray, presets: np.ndarray, iterations: int = NNL
 class EditHead:
     """Per preset expression and block, the weights of the local edit (see the module docstring)."""
 
-    weights: np.ndarray  # (P, L, L, F) float32
-    presets: np.ndarray  # (P, E) float32 the presets' expression codes (the neutral one excluded: its Δ is 0)
+    weights: np.ndarray  # (X, L, L, F) float32, every preset's change from a source map, the neutral one included
+    presets: np.ndarray  # (X, E) float32 the presets' expression codes
     preset_names: tuple[str, ...]
     code_names: tuple[str, ...]
     block: int
     radius: int
     meta: dict
+    neutral: int = 0  # the neutral preset: its "change" is what the source's capture noise is (`denoise`)
 
     @property
     def size(self) -> int:
         return self.weights.shape[1] * self.block
 
-    def change(self, maps_mm, source_codes, target_codes, age_years) -> np.ndarray:
+    @property
+    def _moving(self) -> np.ndarray:
+        return np.array([p for p in range(len(self.presets)) if p != self.neutral])
+
+    def change(self, maps_mm, source_codes, target_codes, age_years, denoise: bool = False) -> np.ndarray:
         """(B, H, W) or (H, W) maps at source codes (B, E) and ages (B,) → the head's change to target codes (B, E):
-        the presets' weights mixed by α(target) − α(source) per block, interpolated, applied to the maps' features."""
+        each preset's structural change (its change less the neutral one's) mixed by α(target) − α(source) per
+        block, interpolated, applied to the maps' features; zero at the source state. `denoise`: also remove what
+        the head reads as capture noise (the neutral preset's change), at every state, the source's included:
+        for maps from scans and fits, not for clean maps."""
         x = np.asarray(maps_mm, np.float32)
         single = x.ndim == 2
         x = x[None] if single else x
@@ -133,11 +145,21 @@ class EditHead:
         s = np.broadcast_to(np.asarray(source_codes, np.float32), (b, e))
         t = np.broadcast_to(np.asarray(target_codes, np.float32), (b, e))
         ages = np.broadcast_to(np.asarray(age_years, np.float32), (b,))
-        da = preset_weights(t, self.presets) - preset_weights(s, self.presets)  # (B, P)
+        moving = self._moving
+        presets = self.presets[moving]
+        da = preset_weights(t, presets) - preset_weights(s, presets)  # (B, P)
+        structure = self.weights[moving] - self.weights[self.neutral]
         out = np.zeros_like(x)
-        for i in np.flatnonzero(np.abs(da).max(axis=1) > 1e-6):
-            k = upsample(np.tensordot(da[i], self.weights, axes=1), self.block)  # (H, W, F)
-            out[i] = np.einsum("hwf,hwf->hw", features(x[i : i + 1], ages[i : i + 1], self.radius)[0], k)
+        for i in range(b):
+            active = np.abs(da[i]).max() > 1e-6
+            if not (active or denoise):
+                continue
+            k = np.tensordot(da[i], structure, axes=1) if active else np.zeros_like(self.weights[0])
+            if denoise:
+                k = k + self.weights[self.neutral]
+            out[i] = np.einsum(
+                "hwf,hwf->hw", features(x[i : i + 1], ages[i : i + 1], self.radius)[0], upsample(k, self.block)
+            )
         return out[0] if single else out
 
     # ------------------------------------------------------------------------------------------------- files
@@ -145,7 +167,7 @@ class EditHead:
         from safetensors.numpy import save_file
 
         path = Path(path)
-        config = {"block": self.block, "radius": self.radius, "size": self.size}
+        config = {"block": self.block, "radius": self.radius, "size": self.size, "neutral": self.neutral}
         metadata = {
             "format": FORMAT,
             "format_version": str(FORMAT_VERSION),
@@ -185,6 +207,7 @@ class EditHead:
                 int(config["block"]),
                 int(config["radius"]),
                 json.loads(md.get("meta", "{}")),
+                int(config["neutral"]),
             )
         except (KeyError, ValueError) as e:
             raise CheckpointError(f"{path}: its settings cannot be read ({e}); the file is damaged") from None
@@ -252,7 +275,7 @@ class _Accumulator:
 
 
 def fit_edit_head(
-    identities: Iterable[tuple[np.ndarray, float]],
+    identities: Iterable[tuple[np.ndarray, np.ndarray, float]],
     table: np.ndarray,
     expression_names,
     code_names,
@@ -262,27 +285,28 @@ def fit_edit_head(
     ridge: float = RIDGE,
     meta: dict | None = None,
 ) -> EditHead:
-    """Fit from (maps (X, H, W) mm, one per expression of `table` (X, E), the person's age) pairs."""
+    """Fit from (source (H, W) mm, targets (X, H, W) mm at each expression of `table` (X, E), the person's age):
+    each preset's change target − source is regressed on the source's features; the neutral target's change is
+    the source's capture noise (zero for a clean source)."""
     table = np.asarray(table, np.float32)
-    keep = [e for e in range(len(table)) if e != neutral]
     acc = None
-    for maps, age in identities:
-        maps = np.asarray(maps, np.float32)
-        if maps.shape[0] != len(table):
-            raise ShapeError(f"each identity needs {len(table)} maps (one per expression), got {maps.shape[0]}")
+    for source, targets, age in identities:
+        source, targets = np.asarray(source, np.float32), np.asarray(targets, np.float32)
+        if targets.shape[0] != len(table):
+            raise ShapeError(f"each identity needs {len(table)} maps (one per expression), got {targets.shape[0]}")
         if acc is None:
-            acc = _Accumulator(maps.shape[-1], len(keep), block, radius)
-        x = maps[neutral]
-        acc.add(x, maps[keep] - x, float(age))
+            acc = _Accumulator(source.shape[-1], len(table), block, radius)
+        acc.add(source, targets - source, float(age))
     if acc is None or acc.identities < 2:
         raise ShapeError("the edit head needs at least 2 identities")
     meta = dict(meta or {}, identities=acc.identities, ridge=ridge)
-    names = [str(expression_names[e]) for e in keep]
-    return EditHead(acc.solve(ridge), table[keep], tuple(names), tuple(code_names), block, radius, meta)
+    names = tuple(str(n) for n in expression_names)
+    return EditHead(acc.solve(ridge), table, names, tuple(code_names), block, radius, meta, int(neutral))
 
 
 def stream_identities(corpus, count: int, workers: int = 1, seed: int | None = None, progress=None):
-    """(maps, age) of `count` fresh identities from the corpus' training stream (`model.stream`), in order."""
+    """(source, targets, age) of `count` fresh identities of the corpus' training stream (`model.stream`), in
+    order: the neutral capture and the captures at every expression."""
     from .stream import GeneratorSettings, IdentityStream, stream_seed
 
     settings = GeneratorSettings.of_corpus(corpus, stream_seed(corpus, seed))
@@ -295,7 +319,8 @@ def stream_identities(corpus, count: int, workers: int = 1, seed: int | None = N
             s.keep_only([])
             if progress is not None:
                 progress(i + 1, count)
-            yield np.asarray(item["maps"], np.float32), float(item["ages"][0])
+            maps = np.asarray(item["maps"], np.float32)
+            yield maps[0], maps, float(item["ages"][0])  # captured targets: the neutral's own change is 0
 
 
 def _expected_identity(args) -> tuple[np.ndarray, np.ndarray, float]:
@@ -311,9 +336,9 @@ def _expected_identity(args) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def expected_identities(corpus, count: int, sources: str = "both", workers: int = 1, seed=None, progress=None):
-    """(maps, age) of `count` fresh stream identities whose targets are the generator's EXPECTED maps at each preset;
-    the source (maps[0]) is the expected neutral map ("expected"), the neutral capture ("capture"), or one item of
-    each ("both": the head then learns to move clean maps and captured ones alike)."""
+    """(source, targets, age) of `count` fresh stream identities; the targets are the generator's EXPECTED maps at
+    each preset, the source the expected neutral map ("expected"), the neutral capture ("capture"), or one item of
+    each ("both": the head then learns to move clean maps and captured ones alike, and what a capture's noise is)."""
     import multiprocessing as mp
 
     from ..corpus import synth
@@ -332,9 +357,9 @@ def expected_identities(corpus, count: int, sources: str = "both", workers: int 
     try:
         for i, (maps, capture, age) in enumerate(results):
             if sources in ("expected", "both"):
-                yield maps, age
+                yield maps[0], maps, age
             if sources in ("capture", "both"):
-                yield np.concatenate([capture[None], maps[1:]]), age
+                yield capture, maps, age
             if progress is not None:
                 progress(i + 1, count)
     finally:
@@ -344,9 +369,10 @@ def expected_identities(corpus, count: int, sources: str = "both", workers: int 
 
 
 def npy_identities(path, ages, progress=None):
-    """(maps, age) from a (N, X, H, W) array file (`scripts/model_bounds.py generate`) and the N ages."""
+    """(source, targets, age) from a (N, X, H, W) array of captures (`scripts/model_bounds.py generate`) and ages."""
     a = np.load(path, mmap_mode="r")
     for i in range(a.shape[0]):
         if progress is not None:
             progress(i + 1, a.shape[0])
-        yield np.asarray(a[i], np.float32), float(ages[i])
+        maps = np.asarray(a[i], np.float32)
+        yield maps[0], maps, float(ages[i])

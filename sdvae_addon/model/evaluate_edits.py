@@ -45,6 +45,7 @@ BAND_TEXELS = (2.0, 8.0)  # the wrinkle band: wavelengths in texels
 SOURCE_TOLERANCE_MM = 1e-3  # the corpus map is the source when it is this close (RMS) to the generator's render
 METHODS = ("unchanged", "zero", "mean map", "mean delta", "direct", "residual")
 HEAD_METHOD = "residual + head"  # scored when the codec has an edit head (`edit_head.py`)
+DENOISE_METHOD = "residual + head, denoised"  # the same with the head's denoising (for scans and fits)
 KINDS = ("expression", "older", "younger")
 
 
@@ -258,7 +259,7 @@ def edit_scores(
     n_expr = len(corpus.expression_names)
     weights = band_weights(corpus.size, band_texels)
     head = getattr(codec, "head", None)
-    methods = (*METHODS, HEAD_METHOD) if head is not None else METHODS
+    methods = (*METHODS, HEAD_METHOD, DENOISE_METHOD) if head is not None else METHODS
     kinds = {k: _Scores(methods) for k in KINDS}
     per_expr = {e: {m: 0.0 for m in methods} | {"true_change": 0.0, "texels": 0} for e in range(n_expr)}
     recon_sse, recon_texels = 0.0, 0
@@ -319,8 +320,10 @@ def edit_scores(
         }
         if head is not None:  # the local part of the edit: the expressions' changes of x itself (none for age)
             sources = np.repeat(x[None], len(t_codes), 0)
-            local = head.change(sources, codes[neutral], t_codes, np.full(len(t_codes), age, np.float32))
-            preds[HEAD_METHOD] = preds["residual"] + local
+            ages = np.full(len(t_codes), age, np.float32)
+            for name, denoise in ((HEAD_METHOD, False), (DENOISE_METHOD, True)):
+                change = head.change(sources, codes[neutral], t_codes, ages, denoise=denoise)
+                preds[name] = preds["residual"] + change
         preds = {k: np.broadcast_to(v, truth.shape) for k, v in preds.items()}
         expr = [e for e in range(n_expr) if e != neutral]
         for kind, sel, delta_age in (
@@ -469,7 +472,7 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
                 ]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
         cols = ("true_change", "unchanged", "mean delta", "direct", "residual")
-        cols += (HEAD_METHOD,) if HEAD_METHOD in next(iter(per.values())) else ()
+        cols += (HEAD_METHOD, DENOISE_METHOD) if HEAD_METHOD in next(iter(per.values())) else ()
         lines += ["", "| RMSE per expression (mm) | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
         for name, v in per.items():
             lines.append(f"| {name} | " + " | ".join(f"{v[c]:.4f}" for c in cols) + " |")
