@@ -134,10 +134,12 @@ def edit_source(ob) -> EditSource | None:
     return EditSource(hit[1], _floats(ob.sdvae.source_code), float(np.float32(ob.sdvae.source_age_years)))
 
 
-def set_edit_source(ob, map_mm, code, age_years: float) -> None:
+def set_edit_source(ob, map_mm, code, age_years: float, denoise: bool = False) -> None:
     """Keep `map_mm` (mm) on the face as the source of its identity (a packed float image, saved with the file)
-    with the expression code and age it shows; edits become Residual (the default where there is a source)."""
+    with the expression code and age it shows; edits become Residual (the default where there is a source).
+    `denoise`: a map measured from a scan, whose capture noise the edits take out (Denoise Source)."""
     props = ob.sdvae
+    props.denoise_source = bool(denoise)
     img = face_object.new_detail_image(f"{ob.name} source", int(np.shape(map_mm)[0]))
     face_object.write_map(img, map_mm, pack=True)
     _SOURCES.pop(ob.session_uid, None)
@@ -184,7 +186,9 @@ def _edit_key(ob) -> tuple:
     img = ob.sdvae.source_map
     if edit_mode(ob) == "direct":
         return ("direct",)
-    return ("residual", img.as_pointer(), img.name, _floats(ob.sdvae.source_code).tobytes(), ob.sdvae.source_age_years)
+    p = ob.sdvae
+    code = _floats(p.source_code).tobytes()
+    return ("residual", img.as_pointer(), img.name, code, p.source_age_years, p.denoise_source)
 
 
 def face_map(ob, rt, z, code, age_years: float) -> np.ndarray:
@@ -193,7 +197,8 @@ def face_map(ob, rt, z, code, age_years: float) -> np.ndarray:
     src = edit_source(ob) if edit_mode(ob) == "residual" else None
     if src is None:
         return rt.decode(z, code, age_years)
-    return rt.edit(src.map_mm, z, src.code, src.age_years, code, age_years, mode="residual")
+    denoise = bool(getattr(ob.sdvae, "denoise_source", False))
+    return rt.edit(src.map_mm, z, src.code, src.age_years, code, age_years, mode="residual", denoise=denoise)
 
 
 def expression_code(ob, names, depsgraph=None) -> np.ndarray:

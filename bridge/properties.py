@@ -171,6 +171,13 @@ class SDVAE_PG_object(bpy.types.PropertyGroup):
         default="RESIDUAL",
         update=_update_detail,
     )
+    denoise_source: BoolProperty(
+        name="Denoise Source",
+        description="Residual edits also take out what the checkpoint's edit head reads as the source map's "
+        "capture noise, at every state (for maps from scans and fits; leave off for clean, sculpted maps)",
+        default=False,
+        update=_update_detail,
+    )
     source_map: PointerProperty(
         type=bpy.types.Image,
         name="Source map",

@@ -101,6 +101,7 @@ class VIEW3D_PT_sdvae_identity(_FaceSection, bpy.types.Panel):
             col.label(text="Sampled identity: decoded directly")
         else:
             col.prop(props, "source_age_years")
+            col.prop(props, "denoise_source")
             keys = sum(abs(v.value) > 1e-4 for v in props.source_code)
             col.label(text=f"Source: {props.source_map.name} ({'neutral' if not keys else f'{keys} keys'})")
         err = live.last_error(ob)

@@ -70,7 +70,9 @@ def test_residual_edit_from_map_keeps_the_map_and_adds_the_models_change(clean_s
     _set_state(ob, 62.0, mouthSmile_L=0.7, browInnerUp_R=0.5)
     t = _code(rt, mouthSmile_L=0.7, browInnerUp_R=0.5)
     expected = scan + (rt.decode(z, t, 62.0) - rt.decode(z, s, 40.0))
-    np.testing.assert_allclose(_shown(addon, ob), expected, atol=1e-6)
+    assert rt.edit_head is not None  # the shipped checkpoint's edit head moves the map's own detail too
+    expected += rt.edit_head.change(scan, s, t, 40.0)
+    np.testing.assert_allclose(_shown(addon, ob), expected, atol=1e-5)
     np.testing.assert_array_equal(_shown(addon, ob), rt.edit(scan, z, s, 40.0, t, 62.0))
     assert np.abs(_shown(addon, ob) - rt.decode(z, t, 62.0)).max() > 0.03  # the ridges stay: not a plain decode
     # Direct: the plain decoding, exactly.
@@ -79,6 +81,13 @@ def test_residual_edit_from_map_keeps_the_map_and_adds_the_models_change(clean_s
     np.testing.assert_array_equal(_shown(addon, ob), rt.decode(z, t, 62.0))
     props.edit_mode = "RESIDUAL"
     np.testing.assert_array_equal(_shown(addon, ob), rt.edit(scan, z, s, 40.0, t, 62.0))
+    # Denoise Source: the head's reading of the source's capture noise taken out, at the source state too.
+    props.denoise_source = True
+    np.testing.assert_array_equal(_shown(addon, ob), rt.edit(scan, z, s, 40.0, t, 62.0, denoise=True))
+    _set_state(ob, 40.0)
+    np.testing.assert_allclose(_shown(addon, ob), scan + rt.edit_head.change(scan, s, s, 40.0, denoise=True), atol=1e-5)
+    props.denoise_source = False
+    np.testing.assert_array_equal(_shown(addon, ob), scan)
 
 
 def test_residual_edit_follows_keyframes_bakes_and_survives_save(clean_scene, addon, rt, tmp_path):
