@@ -29,7 +29,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-RADIUS = 1  # 3×3 neighbourhood
 RIDGE = 1e-3  # per texel, times the number of identities
 
 
@@ -99,21 +98,10 @@ def cmd_pca(args) -> dict:
     return out
 
 
-def _features(x: np.ndarray, age_norm: np.ndarray) -> np.ndarray:
-    """(n, H, W) maps → (n, H, W, F): the 3×3 neighbourhood, its products with the age, 1 and the age."""
-    r, h, w = RADIUS, x.shape[1], x.shape[2]
-    p = np.pad(x, ((0, 0), (r, r), (r, r)))
-    offsets = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
-    nb = np.stack([p[:, r + dy : r + dy + h, r + dx : r + dx + w] for dy, dx in offsets], -1)
-    a = age_norm[:, None, None, None].astype(np.float32)
-    ones = np.ones(nb.shape[:3] + (1,), np.float32)
-    return np.concatenate([nb, nb * a, ones, ones * a], -1)
-
-
 def cmd_local_edit(args) -> dict:
     from sdvae_addon.corpus import synth
     from sdvae_addon.corpus.store import Corpus
-    from sdvae_addon.model import normalise_age
+    from sdvae_addon.model.edit_head import features
     from sdvae_addon.model.stream import stream_seed
 
     c, mask = _corpus(args.data)
@@ -121,16 +109,16 @@ def cmd_local_edit(args) -> dict:
     n, size = s.shape[0], s.shape[2]
     synth._init_worker(None, size)
     gen, table = synth._WORKER["gen"], synth._WORKER["table"]
-    ages = normalise_age(stream_ages(stream_seed(Corpus(args.data), None), n))
+    ages_years = stream_ages(stream_seed(Corpus(args.data), None), n)
     test_ids = np.unique(c.identity[c.indices("test")])[: args.test_identities]
     people = [gen.identity(int(c.meta["seed"]), int(i)) for i in test_ids]
     if args.source == "capture":
         x_src = np.stack([c.maps(c.indices("test", identity=[int(i)], expression=0))[0] for i in test_ids])
     else:
         x_src = np.stack([gen.render(p, table[0]) for p in people])
-    f_test = _features(x_src.astype(np.float32), normalise_age(np.array([p.age for p in people], np.float32)))
+    f_test = features(x_src.astype(np.float32), np.array([p.age for p in people], np.float32))
     x_n = np.asarray(s[:, 0], np.float32)
-    f_train = _features(x_n, ages)
+    f_train = features(x_n, ages_years)
     nf, hw, rows = f_train.shape[-1], size * size, 16
     g_inv = np.zeros((hw, nf, nf), np.float32)
     for r0 in range(0, size, rows):
