@@ -153,7 +153,7 @@ class DetailModel:
         source[same] = target[same]  # at the source state the edit is the map itself, whatever the batch order
         out = residual_edit(x, target, source)
         if local and self.edit_head is not None:
-            out += self.edit_head.change(x, codes[0], codes[1], ages[0], denoise=denoise)
+            out += self.edit_head.change(x, codes[0], codes[1], ages[0], denoise, ages[1])
         return out[0] if single else out
 
     def sample(self, n: int = 1, seed: int = 0) -> np.ndarray:

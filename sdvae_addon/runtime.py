@@ -326,7 +326,7 @@ class DetailRuntime:
         out = residual_edit(x, target, self.decode(z, source_code, source_age_years))
         head = self.edit_head if local else None
         if head is not None:
-            out += head.change(x, source_code, target_code, source_age_years, denoise=denoise)
+            out += head.change(x, source_code, target_code, source_age_years, denoise, target_age_years)
         return out
 
     # ------------------------------------------------------------------------------------------------------ encode

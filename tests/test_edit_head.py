@@ -142,3 +142,34 @@ def test_residual_edits_add_the_head_beside_a_checkpoint(tmp_path):
     np.testing.assert_allclose(
         api - model.edit(x, z, table[0], 40.0, table[1], 40.0, local=False), with_head - plain, atol=1e-4
     )
+
+
+def test_age_part_learns_a_person_deepening_with_age():
+    """Maps whose texture deepens by 60 % per unit of normalised age (and the same person at other ages): the age
+    part moves a map to another age by that much, zero at its own age, and loads back from its file."""
+    from sdvae_addon.model import normalise_age
+
+    table = _presets()
+    rng = np.random.default_rng(3)
+
+    def person():
+        x = rng.normal(0, 0.05, (SIZE, SIZE)).astype(np.float32)
+        age = float(rng.uniform(25, 55))
+        t_ages = np.array([age - 20, age - 10, age + 10, age + 20], np.float32)
+        d = normalise_age(t_ages) - normalise_age(age)
+        return x, np.stack([x] * 4), age, np.stack([x * (1 + 0.6 * k) for k in d]), t_ages
+
+    head = eh.fit_edit_head((person() for _ in range(200)), table, ["n", "a", "b", "c"], tuple("abcdef"))
+    assert head.age_weights is not None and head.meta["age_identities"] == 200
+    x, _, age, at_ages, t_ages = person()
+    for target, t_age in zip(at_ages, t_ages, strict=True):
+        got = x + head.change(x, table[0], table[0], age, target_age_years=t_age)
+        # measured: 1-3 % of the change's RMS
+        assert np.sqrt(((got - target) ** 2).mean()) < 0.1 * np.sqrt(((target - x) ** 2).mean())
+    np.testing.assert_array_equal(head.change(x, table[0], table[0], age, target_age_years=age), 0.0)
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        back = eh.EditHead.load(head.save(Path(d) / "a.edit.safetensors"))
+    np.testing.assert_allclose(back.age_weights, head.age_weights, rtol=2e-3, atol=2e-3)

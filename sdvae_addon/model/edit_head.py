@@ -48,6 +48,8 @@ RADIUS = 1  # the neighbourhood: (2R + 1)² texels
 BLOCK = 4  # texels per block side: 64 × 64 blocks on a 256² map
 RIDGE = 1e-3  # times the mean diagonal of a block's normal matrix
 NNLS_ITERATIONS = 300
+AGE_STEPS = (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0)  # the age part learns from the same person at these offsets
+AGE_TOP = 80.0  # up to this age (the generator extrapolates sensibly this far)
 
 
 def _age_norm(age_years) -> np.ndarray:
@@ -121,6 +123,7 @@ class EditHead:
     radius: int
     meta: dict
     neutral: int = 0  # the neutral preset: its "change" is what the source's capture noise is (`denoise`)
+    age_weights: np.ndarray | None = None  # (L, L, 2F): an age change d (normalised) moves by f·(d k₁ + d² k₂)
 
     @property
     def size(self) -> int:
@@ -130,7 +133,9 @@ class EditHead:
     def _moving(self) -> np.ndarray:
         return np.array([p for p in range(len(self.presets)) if p != self.neutral])
 
-    def change(self, maps_mm, source_codes, target_codes, age_years, denoise: bool = False) -> np.ndarray:
+    def change(
+        self, maps_mm, source_codes, target_codes, age_years, denoise: bool = False, target_age_years=None
+    ) -> np.ndarray:
         """(B, H, W) or (H, W) maps at source codes (B, E) and ages (B,) → the head's change to target codes (B, E):
         each preset's structural change (its change less the neutral one's) mixed by α(target) − α(source) per
         block, interpolated, applied to the maps' features; zero at the source state. `denoise`: also remove what
@@ -145,16 +150,21 @@ class EditHead:
         s = np.broadcast_to(np.asarray(source_codes, np.float32), (b, e))
         t = np.broadcast_to(np.asarray(target_codes, np.float32), (b, e))
         ages = np.broadcast_to(np.asarray(age_years, np.float32), (b,))
+        t_ages = ages if target_age_years is None else np.broadcast_to(np.asarray(target_age_years, np.float32), (b,))
+        d_age = _age_norm(t_ages) - _age_norm(ages) if self.age_weights is not None else np.zeros(b, np.float32)
         moving = self._moving
         presets = self.presets[moving]
         da = preset_weights(t, presets) - preset_weights(s, presets)  # (B, P)
         structure = self.weights[moving] - self.weights[self.neutral]
         out = np.zeros_like(x)
         for i in range(b):
-            active = np.abs(da[i]).max() > 1e-6
-            if not (active or denoise):
+            active, aging = np.abs(da[i]).max() > 1e-6, abs(float(d_age[i])) > 1e-6
+            if not (active or aging or denoise):
                 continue
             k = np.tensordot(da[i], structure, axes=1) if active else np.zeros_like(self.weights[0])
+            if aging:
+                nf = k.shape[-1]
+                k = k + d_age[i] * self.age_weights[..., :nf] + d_age[i] ** 2 * self.age_weights[..., nf:]
             if denoise:
                 k = k + self.weights[self.neutral]
             out[i] = np.einsum(
@@ -177,6 +187,8 @@ class EditHead:
             "meta": json.dumps(self.meta),
         }
         tensors = {"weights": self.weights.astype(np.float16), "presets": self.presets.astype(np.float32)}
+        if self.age_weights is not None:
+            tensors["age_weights"] = self.age_weights.astype(np.float16)
         with atomic_path(path) as tmp:
             save_file(tensors, str(tmp), metadata=metadata)
         return path
@@ -191,6 +203,7 @@ class EditHead:
                 md = f.metadata() or {}
                 weights = f.get_tensor("weights").astype(np.float32)
                 presets = f.get_tensor("presets").astype(np.float32)
+                age_weights = f.get_tensor("age_weights").astype(np.float32) if "age_weights" in f.keys() else None
         except Exception as e:  # safetensors raises its own SafetensorError
             raise CheckpointError(f"{path} is not a readable edit head ({type(e).__name__}: {e})") from None
         if md.get("format") != FORMAT:
@@ -208,6 +221,7 @@ class EditHead:
                 int(config["radius"]),
                 json.loads(md.get("meta", "{}")),
                 int(config["neutral"]),
+                age_weights,
             )
         except (KeyError, ValueError) as e:
             raise CheckpointError(f"{path}: its settings cannot be read ({e}); the file is damaged") from None
@@ -274,6 +288,28 @@ class _Accumulator:
         return k.astype(np.float32)
 
 
+class _AgeAccumulator(_Accumulator):
+    """The age part's normal equations: features f·d and f·d² of each (source, target at another age) pair."""
+
+    def __init__(self, size: int, block: int, radius: int):
+        super().__init__(size, 1, block, radius)
+        nf = self.gram.shape[-1]
+        self.gram = np.zeros((self.n, self.n, 2 * nf, 2 * nf), np.float64)
+        self.rhs = np.zeros((1, self.n, self.n, 2 * nf), np.float64)
+
+    def add_ages(self, source_mm, age_years: float, targets_mm, target_ages) -> None:
+        nb, nf = self.n * self.n, self.gram.shape[-1] // 2
+        f = self._blocks(features(source_mm[None], [age_years], self.radius)[0]).reshape(nb, -1, nf)
+        for target, t_age in zip(targets_mm, target_ages, strict=True):
+            d = float(_age_norm(t_age) - _age_norm(age_years))
+            g = np.concatenate([f * d, f * d * d], -1)  # (L², B², 2F)
+            gt = g.transpose(0, 2, 1)
+            self.gram += (gt @ g).reshape(self.gram.shape)
+            y = self._blocks((target - source_mm)[..., None]).reshape(nb, -1, 1)
+            self.rhs[0] += (gt @ y).reshape(self.n, self.n, -1)
+        self.identities += 1
+
+
 def fit_edit_head(
     identities: Iterable[tuple[np.ndarray, np.ndarray, float]],
     table: np.ndarray,
@@ -289,19 +325,23 @@ def fit_edit_head(
     each preset's change target − source is regressed on the source's features; the neutral target's change is
     the source's capture noise (zero for a clean source)."""
     table = np.asarray(table, np.float32)
-    acc = None
-    for source, targets, age in identities:
-        source, targets = np.asarray(source, np.float32), np.asarray(targets, np.float32)
+    acc = ages = None
+    for item in identities:
+        source, targets, age = np.asarray(item[0], np.float32), np.asarray(item[1], np.float32), float(item[2])
         if targets.shape[0] != len(table):
             raise ShapeError(f"each identity needs {len(table)} maps (one per expression), got {targets.shape[0]}")
         if acc is None:
             acc = _Accumulator(source.shape[-1], len(table), block, radius)
-        acc.add(source, targets - source, float(age))
+        acc.add(source, targets - source, age)
+        if len(item) > 3:  # the same person at other ages (at neutral): the age part
+            ages = ages or _AgeAccumulator(source.shape[-1], block, radius)
+            ages.add_ages(source, age, np.asarray(item[3], np.float32), item[4])
     if acc is None or acc.identities < 2:
         raise ShapeError("the edit head needs at least 2 identities")
-    meta = dict(meta or {}, identities=acc.identities, ridge=ridge)
+    meta = dict(meta or {}, identities=acc.identities, ridge=ridge, age_identities=ages.identities if ages else 0)
     names = tuple(str(n) for n in expression_names)
-    return EditHead(acc.solve(ridge), table, names, tuple(code_names), block, radius, meta, int(neutral))
+    age_weights = ages.solve(ridge)[0] if ages is not None and ages.identities >= 2 else None
+    return EditHead(acc.solve(ridge), table, names, tuple(code_names), block, radius, meta, int(neutral), age_weights)
 
 
 def stream_identities(corpus, count: int, workers: int = 1, seed: int | None = None, progress=None):
@@ -327,12 +367,15 @@ def _expected_identity(args) -> tuple[np.ndarray, np.ndarray, float]:
     """One stream identity (in a worker after `synth._init_worker`): its expected maps at every preset expression
     (no capture effects: the truth an edit should reach), its neutral capture, and its age."""
     from ..corpus import synth
+    from ..corpus.generator import AGE_MIN
 
     seed, index = args
     gen, table = synth._WORKER["gen"], synth._WORKER["table"]
     person = gen.identity(seed, index)
     maps = np.stack([gen.render(person, code) for code in table])
-    return maps, gen.render(person, table[0], capture=0), person.age
+    t_ages = np.array([a for a in (person.age + d for d in AGE_STEPS) if AGE_MIN <= a <= AGE_TOP], np.float32)
+    at_ages = np.stack([gen.render(person, table[0], float(a)) for a in t_ages])
+    return maps, gen.render(person, table[0], capture=0), person.age, at_ages, t_ages
 
 
 def expected_identities(corpus, count: int, sources: str = "both", workers: int = 1, seed=None, progress=None):
@@ -355,9 +398,9 @@ def expected_identities(corpus, count: int, sources: str = "both", workers: int 
         synth._init_worker(None, corpus.size)
         pool, results = None, map(_expected_identity, jobs)
     try:
-        for i, (maps, capture, age) in enumerate(results):
-            if sources in ("expected", "both"):
-                yield maps[0], maps, age
+        for i, (maps, capture, age, at_ages, t_ages) in enumerate(results):
+            if sources in ("expected", "both"):  # a clean source also teaches the age part
+                yield maps[0], maps, age, at_ages, t_ages
             if sources in ("capture", "both"):
                 yield capture, maps, age
             if progress is not None:

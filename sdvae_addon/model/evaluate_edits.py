@@ -322,7 +322,7 @@ def edit_scores(
             sources = np.repeat(x[None], len(t_codes), 0)
             ages = np.full(len(t_codes), age, np.float32)
             for name, denoise in ((HEAD_METHOD, False), (DENOISE_METHOD, True)):
-                change = head.change(sources, codes[neutral], t_codes, ages, denoise=denoise)
+                change = head.change(sources, codes[neutral], t_codes, ages, denoise, t_ages)
                 preds[name] = preds["residual"] + change
         preds = {k: np.broadcast_to(v, truth.shape) for k, v in preds.items()}
         expr = [e for e in range(n_expr) if e != neutral]
