@@ -302,8 +302,8 @@ class DetailRuntime:
         """A map at a new expression and age: (H, W) float32 mm.
 
         "residual" (for a map that came from a file, scan or fit): source + G(z, target) - G(z, source) + the edit
-        head's change of the source itself (when the checkpoint has one and `local`: the person's own furrows
-        deepened, the capture's noise taken out, per expression; `model/edit_head.py`), which keeps the map's own
+        head's change of the source itself (when the checkpoint has one and `local`: the person's own furrows and
+        texture moved with the expression and age; `model/edit_head.py`), which keeps the map's own
         detail and returns it exactly at its source state; "direct": G(z, target), what the model makes of the
         identity code alone. `denoise` (residual, with a head): also take out what the head reads as the source's
         capture noise, at every state (for scans and fits, not clean maps). `z` None: the source map's own code
