@@ -71,7 +71,7 @@ def test_residual_edit_from_map_keeps_the_map_and_adds_the_models_change(clean_s
     t = _code(rt, mouthSmile_L=0.7, browInnerUp_R=0.5)
     expected = scan + (rt.decode(z, t, 62.0) - rt.decode(z, s, 40.0))
     assert rt.edit_head is not None  # the shipped checkpoint's edit head moves the map's own detail too
-    expected += rt.edit_head.change(scan, s, t, 40.0)
+    expected += rt.edit_head.change(scan, s, t, 40.0, target_age_years=62.0)
     np.testing.assert_allclose(_shown(addon, ob), expected, atol=1e-5)
     np.testing.assert_array_equal(_shown(addon, ob), rt.edit(scan, z, s, 40.0, t, 62.0))
     assert np.abs(_shown(addon, ob) - rt.decode(z, t, 62.0)).max() > 0.03  # the ridges stay: not a plain decode
