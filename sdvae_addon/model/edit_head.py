@@ -258,11 +258,11 @@ def load_beside(checkpoint_path, code_names=None, size=None) -> EditHead | None:
 class _Accumulator:
     """Pooled normal equations per block: G (L, L, F, F) and, per preset, b (P, L, L, F)."""
 
-    def __init__(self, size: int, presets: int, block: int, radius: int):
+    def __init__(self, size: int, presets: int, block: int, radius: int, widths: int = 1):
         if size % block:
             raise ShapeError(f"the block ({block}) must divide the map size ({size})")
         self.block, self.radius, self.n = block, radius, size // block
-        nf = 2 * (2 * radius + 1) ** 2 + 2
+        nf = widths * (2 * (2 * radius + 1) ** 2 + 2)  # `widths` copies of the features (the age part: f·d, f·d²)
         self.gram = np.zeros((self.n, self.n, nf, nf), np.float64)
         self.rhs = np.zeros((presets, self.n, self.n, nf), np.float64)
         self.identities = 0
@@ -292,10 +292,7 @@ class _AgeAccumulator(_Accumulator):
     """The age part's normal equations: features f·d and f·d² of each (source, target at another age) pair."""
 
     def __init__(self, size: int, block: int, radius: int):
-        super().__init__(size, 1, block, radius)
-        nf = self.gram.shape[-1]
-        self.gram = np.zeros((self.n, self.n, 2 * nf, 2 * nf), np.float64)
-        self.rhs = np.zeros((1, self.n, self.n, 2 * nf), np.float64)
+        super().__init__(size, 1, block, radius, widths=2)
 
     def add_ages(self, source_mm, age_years: float, targets_mm, target_ages) -> None:
         nb, nf = self.n * self.n, self.gram.shape[-1] // 2
@@ -352,7 +349,6 @@ def stream_identities(corpus, count: int, workers: int = 1, seed: int | None = N
     settings = GeneratorSettings.of_corpus(corpus, stream_seed(corpus, seed))
     with IdentityStream(settings, workers=workers) as s:
         ahead = max(2 * workers, 1)
-        s.request(range(min(ahead, count)))
         for i in range(count):
             s.request(range(i, min(i + ahead + 1, count)))
             item = s.get(i)
