@@ -8,6 +8,7 @@ import bpy
 from bpy.props import FloatProperty, IntProperty, StringProperty
 
 from ..sdvae_addon.errors import SdvaeError
+from .fit_scan import SDVAE_OT_fit_scan
 
 
 def object_mode_poll(cls, context) -> bool:
@@ -43,21 +44,72 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
     def poll(cls, context):
         return object_mode_poll(cls, context)
 
-    def invoke(self, context, event):
+    def invoke(self, context, event):  # from the panel: the fit runs while Blender stays responsive; Esc cancels
+        from ..bridge.scan_fit import FitJob
+
         if not self.filepath and not self.image_name:
             context.window_manager.fileselect_add(self)
             return {"RUNNING_MODAL"}
-        return self.execute(context)
+        try:
+            run = self._prepare(context)
+        except SdvaeError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        if not callable(run):  # a params.json: nothing to wait for
+            return self._finish(context, *run)
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._job = FitJob(run).start()
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.modal_handler_add(self)
+        self._status(context, "Fitting the photo: starting (Esc cancels)")
+        return {"RUNNING_MODAL"}
 
-    def execute(self, context):
+    # Fit to Scan's modal loop (timer, progress, Esc) drives this job too
+    modal = SDVAE_OT_fit_scan.modal
+    _stop = SDVAE_OT_fit_scan._stop
+    _status = SDVAE_OT_fit_scan._status
+
+    def execute(self, context):  # blocking: scripts, background mode, redo
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        try:
+            run = self._prepare(context)
+            result = run(progress=lambda stage, f: wm.progress_update(int(100 * f))) if callable(run) else run
+            return self._finish(context, *result)
+        except SdvaeError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        finally:
+            wm.progress_end()
+
+    def finish_job(self, context, job) -> set[str]:
+        """The worker's outcome: a face, or nothing added and the reason reported (cancelled: a warning)."""
+        from ..bridge.scan_fit import report_job_failure
+
+        if report_job_failure(self, job):
+            return {"CANCELLED"}
+        try:
+            return self._finish(context, *job.result)
+        except SdvaeError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+
+    def _finish(self, context, params, image, photo, warnings, summary) -> set[str]:
+        """Main thread: the face posed as fitted and its camera, with the photo (an image datablock, else loaded
+        from `photo`) as the background; on failure the scene is as it was (a photo loaded here is removed)."""
         from ..bridge import photo_fit
 
-        wm = context.window_manager
-        wm.progress_begin(0, 3)
         images_before = set(bpy.data.images)
         try:
-            params, image, warnings, summary = self._fit(context, wm)
-            wm.progress_update(2)
+            image.name  # noqa: B018 - ReferenceError: the image was deleted while the fit ran
+        except AttributeError:  # None: the photo is loaded from its file
+            pass
+        except ReferenceError:
+            image = None
+        try:
+            if image is None and photo is not None:
+                image = photo_fit.load_photo(photo)
             name = f"{image.name if image is not None else 'Photo'} SDVAE"
             face, cam = photo_fit.create_photo_face(
                 context, self._model, params, image, checkpoint=self.checkpoint or "default", seed=self.seed,
@@ -69,16 +121,15 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
                     bpy.data.images.remove(img)
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
-        finally:
-            wm.progress_end()
         for w in warnings:
             self.report({"WARNING"}, w)
         self.report({"INFO"}, f"{face.name} and {cam.name}: {summary}")
         return {"FINISHED"}
 
-    def _fit(self, context, wm):
-        """(params as in params.json, the background image or None, warnings, a summary line). Nothing in the
-        scene changes here but a photo loaded as an image (removed again by execute on failure)."""
+    def _prepare(self, context):
+        """Main thread: a params.json's (params, None, photo path or None, warnings, summary), or for a photo a
+        callable (progress=(stage, fraction), cancel=() -> bool) that fits it in any thread (it reads no Blender
+        data: an image datablock's pixels are read here) and returns the same. Nothing in the scene changes."""
         import json
         from pathlib import Path
 
@@ -93,35 +144,31 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
             except (OSError, ValueError) as e:
                 raise InputFileError(f"{path}: not a readable params.json ({e})") from None
             photo = Path(str(params.get("image") or _report_image(path))) if isinstance(params, dict) else Path()
-            image = photo_fit.load_photo(photo) if photo.is_file() else None
-            return params, image, (), f"imported {path.name}"
+            return params, None, photo if photo.is_file() else None, (), f"imported {path.name}"
         missing = dependencies.fitting_missing()
         if missing:
             raise MissingDependencyError("Fit to Photo: " + "; ".join(missing))
         from ..sdvae_addon.fit.photo import PhotoFitConfig, fit_photo, params_dict
 
+        image = None
         if self.image_name:
             image = bpy.data.images.get(self.image_name)
             if image is None:
                 raise InputFileError(f"no image named {self.image_name!r} in this file")
             source = photo_fit.photo_source(image)
         elif path is not None:
-            source, image = path, None
+            source = path
         else:
             raise InputFileError("Fit to Photo: choose a photo file or an image")
         cfg = PhotoFitConfig(focal_mm=self.focal_mm or None, age_years=self.age_years)
-        wm.progress_update(1)
-        fit = fit_photo(source, cfg, model=model)
-        params = params_dict(fit, model.expression_names)
-        if image is None:
-            image = photo_fit.load_photo(path)
-        lm = fit.report["landmark_rmse_px"]["after"]
-        return (
-            params,
-            image,
-            fit.warnings,
-            f"landmarks within {lm:.1f} px, focal {fit.landmark_fit.camera.focal_mm:.0f} mm",
-        )
+
+        def run(progress=None, cancel=None):
+            fit = fit_photo(source, cfg, model=model, progress=progress, cancel=cancel)
+            lm = fit.report["landmark_rmse_px"]["after"]
+            summary = f"landmarks within {lm:.1f} px, focal {fit.landmark_fit.camera.focal_mm:.0f} mm"
+            return params_dict(fit, model.expression_names), image, path, fit.warnings, summary
+
+        return run
 
 
 def _report_image(params_path) -> str:

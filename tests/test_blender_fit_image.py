@@ -84,15 +84,57 @@ def test_fit_image_places_face_and_camera_as_fitted(clean_scene, addon, ict_mode
     assert err < 0.3, err
 
 
-def test_fit_image_fits_a_photo_file(clean_scene, addon, ict_model):
-    """The operator's own fit (MediaPipe and LBFGS in Blender's process) on the photo file."""
+def _fit_image_op(addon, **props):
+    """Fit to Photo's operator as the panel's invoke drives it (its worker job), without a window."""
+    import types
+
+    op = types.SimpleNamespace(filepath="", image_name="", focal_mm=0.0, age_years=40.0, checkpoint="default", seed=0,
+                               subdivision_level=1, reports=[])  # fmt: skip
+    op.__dict__.update(props)
+    op.report = lambda kind, text: op.reports.append((kind, text))
+    op_cls = addon.operators.fit_image.SDVAE_OT_fit_image
+    op._finish = types.MethodType(op_cls._finish, op)
+    return op_cls, op
+
+
+def test_fit_image_fits_a_photo_file_in_a_worker(clean_scene, addon, ict_model):
+    """The UI path: the operator's own fit (MediaPipe and LBFGS in Blender's process) runs in Fit to Scan's worker
+    job, reporting its stages in order, and the main thread then adds the face, its camera and the photo."""
+    import importlib
+
     pytest.importorskip("mediapipe")
+    op_cls, op = _fit_image_op(addon, filepath=str(PHOTO), age_years=35.0)
     before, _ = _state()
-    assert bpy.ops.sdvae.fit_image(filepath=str(PHOTO), age_years=35.0) == {"FINISHED"}
+    job = importlib.import_module(addon.__name__ + ".bridge.scan_fit").FitJob(op_cls._prepare(op, bpy.context))
+    assert _state()[0] == before  # preparing reads the scene and changes nothing
+    seen = []
+    job._progress = lambda stage, f: seen.append((stage, f))
+    job.start().wait(120)
+    assert job.done and job.error is None
+    assert [s for s, _ in seen] == ["landmarks", "shape", "light", "detail", "done"]
+    assert [f for _, f in seen] == sorted(f for _, f in seen)
+    assert op_cls.finish_job(op, bpy.context, job) == {"FINISHED"}
     after, (w, h, cam, *_) = _state()
     assert after["objects"] == before["objects"] + 2 and after["cameras"] == before["cameras"] + 1
     assert (w, h) == (910, 1137) and cam.data.background_images[0].image.filepath.endswith(PHOTO.name)
     assert bpy.context.active_object.sdvae.age_years == pytest.approx(35.0)
+    assert op.reports[-1][0] == {"INFO"} and "landmarks within" in op.reports[-1][1]
+
+
+def test_fit_image_job_cancelled_adds_nothing(clean_scene, addon):
+    """Esc during Fit to Photo: the fit stops at its next stage, nothing is added, and a warning says so."""
+    import importlib
+
+    pytest.importorskip("mediapipe")
+    op_cls, op = _fit_image_op(addon, filepath=str(PHOTO))
+    job = importlib.import_module(addon.__name__ + ".bridge.scan_fit").FitJob(op_cls._prepare(op, bpy.context))
+    job._progress = lambda stage, f: job.cancel()  # Esc as the first stage starts
+    before = _state()
+    job.start().wait(120)
+    assert job.done and type(job.error).__name__ == "FitCancelled"
+    assert op_cls.finish_job(op, bpy.context, job) == {"CANCELLED"}
+    assert op.reports == [({"WARNING"}, "Fit to Photo cancelled: nothing was added")]
+    assert _state() == before
 
 
 def test_fit_image_bad_input_changes_nothing(clean_scene, addon, tmp_path):

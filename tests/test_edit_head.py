@@ -62,6 +62,38 @@ def test_fit_recovers_a_known_local_gain_and_is_zero_at_the_source_state():
     np.testing.assert_allclose(between, head.change(source, table[0], table[3], age) - full, atol=1e-5)
 
 
+def test_edits_from_an_expression_go_back_through_its_neutral(tmp_path):
+    """A source that already shows preset p: the return part takes it back to its neutral first (clean sources with
+    their ages teach it), so p → q reaches x·(1 + g_q) and p → neutral x; read off the source itself, p's furrows
+    would be deepened again (x·(1 + g_p)(1 + g_q − g_p))."""
+    import dataclasses
+
+    table = _presets()
+    gains = np.stack([np.full((SIZE, SIZE), g, np.float32) for g in (0.8, 0.5, -0.3)])
+
+    def clean(n, seed):  # (source, targets, age, maps at other ages, those ages): age changes nothing here
+        for source, targets, age in _toy_identities(n, gains, seed):
+            yield source, targets, age, source[None], np.array([age + 10.0], np.float32)
+
+    head = eh.fit_edit_head(clean(300, 0), table, ["n", "a", "b", "c"], tuple("abcdef"))
+    assert head.return_weights is not None and head.meta["return_identities"] == 300
+    _, targets, age, _, _ = next(clean(1, 99))
+    old = dataclasses.replace(head, return_weights=None)
+    rms = lambda a: float(np.sqrt((a[2:-2, 2:-2] ** 2).mean()))  # noqa: E731
+    for p, q in ((1, 2), (1, 0), (3, 1), (2, 3)):
+        want = targets[q] - targets[p]
+        got = head.change(targets[p], table[p], table[q], age)
+        naive = old.change(targets[p], table[p], table[q], age)
+        # measured: 2-4 % of the change's RMS with the return part, 32-75 % without it
+        assert rms(got - want) < 0.05 * rms(want) < rms(naive - want), (p, q)
+    np.testing.assert_array_equal(head.change(targets[2], table[2], table[2], age), 0.0)  # still the map itself
+    back = eh.EditHead.load(head.save(tmp_path / "r.edit.safetensors"))
+    np.testing.assert_allclose(back.return_weights, head.return_weights, atol=2e-3)
+    # a neutral source needs no return: the edit is the one the head made before
+    from_neutral = head.change(targets[0], table[0], table[1], age)
+    np.testing.assert_allclose(from_neutral, old.change(targets[0], table[0], table[1], age))
+
+
 def test_capture_noise_is_learnt_apart_from_the_structure():
     """Learnt from clean sources and noisy captures alike, the structure moves both the same way; `denoise` takes a
     capture's noise out (here it is white, so the 3 × 3 neighbourhood can only shrink it: Wiener-like)."""
@@ -96,6 +128,7 @@ def test_files_round_trip_and_bad_files_say_so(tmp_path):
     path = head.save(tmp_path / "m.edit.safetensors")
     back = eh.EditHead.load(path)
     np.testing.assert_allclose(back.weights, head.weights, atol=2e-3)  # stored as float16
+    assert back.return_weights is None  # no clean sources with ages: a head without a return part, as before
     assert back.code_names == head.code_names and back.meta["x"] == 1 and back.meta["identities"] == 5
     (tmp_path / "bad.edit.safetensors").write_bytes(b"not a head")
     with pytest.raises(CheckpointError, match="not a readable edit head"):

@@ -80,11 +80,11 @@ class FakeCorpus:
 
 
 class Oracle:
-    """Encodes a neutral map to its identity's index and decodes with the generator: the truth itself."""
+    """Encodes a map (any expression) to its identity's index and decodes with the generator: the truth itself."""
 
     def __init__(self, gen, corpus):
         self.gen = gen
-        rows = corpus.indices(expression=0)
+        rows = corpus.indices()
         self.lookup = {corpus.map(r).tobytes(): int(corpus.identity[r]) for r in rows}
 
     def encode(self, maps):
@@ -265,8 +265,10 @@ def test_oracle_scores_zero_error_and_captures_all_change(setup):
         assert m["unchanged"]["change_captured"] == 0 and m["unchanged"]["change_r2"] == pytest.approx(0, abs=1e-9)
         assert m["zero"]["rmse_mm"] == pytest.approx(k["rms_truth_mm"], rel=1e-6)
     assert r["kinds"]["expression"]["edits"] == 3 * 19 and r["kinds"]["older"]["edits"] == 3
-    # Additive expressions: the training mean delta is every identity's exact change.
-    assert r["kinds"]["expression"]["methods"]["mean delta"]["rmse_mm"] < 1e-6
+    assert r["kinds"]["from expression"]["edits"] == 3 * 19  # a preset source to the 18 others and neutral
+    # Additive expressions: the training mean delta is every identity's exact change, from neutral or a preset.
+    for kind in ("expression", "from expression"):
+        assert r["kinds"][kind]["methods"]["mean delta"]["rmse_mm"] < 1e-6
     # The mean map's RMSE at expression 1, by hand over the three test identities.
     truth = corpus.maps(corpus.indices(identity=[7, 8, 9], expression=1))
     hand = np.sqrt(np.mean(np.square(base.mean_map_mm.astype(np.float64) - truth)))

@@ -91,19 +91,38 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
                 "missing": _rmse(fit.fitted_map_mm, truth, missing),
             },  # fmt: skip
         }
-        # The edit test: other expressions and ages of the same person, against the generator's truth.
         completed = fit.completed_map_mm
+        state = (fit.z_id, fit.detail_expression, fit.age_years)
+        if dm.edit_head is not None:  # what Fit to Scan gives with Denoise Source: the scan's noise taken out
+            clean = dm.edit(completed, *state, fit.detail_expression, fit.age_years, denoise=True)
+            clean = clean * gen.anatomy.face_mask
+            rows["completed_denoised"] = {
+                "visible": _rmse(clean, truth, visible),
+                "missing": _rmse(clean, truth, missing),
+            }  # fmt: skip
+        # The edit test: other expressions and ages of the same person, against the generator's truth.
         source = dm.decode(fit.z_id, fit.detail_expression, fit.age_years) * gen.anatomy.face_mask
-        edits = {"unchanged": [], "direct": [], "residual": []}
-        targets = [(table[e], syn.age_years) for e in EDIT_EXPRESSIONS]
-        targets += [(syn.expression, min(syn.age_years + EDIT_AGE_SHIFT_YEARS, 68.0)),
-                    (syn.expression, max(syn.age_years - EDIT_AGE_SHIFT_YEARS, 16.0))]  # fmt: skip
-        for code, age in targets:
+        edits = {"unchanged": [], "unchanged_completed": [], "direct": [], "residual": []}
+        if dm.edit_head is not None:
+            edits |= {"residual_head": [], "residual_head_denoised": []}
+        # Each edit as a user makes it: from the fitted state (its expression and age) to a preset expression at
+        # the fitted age, or the fitted expression 25 years older or younger; the truth is the same edit of the
+        # true state. (truth code, truth age, model code, model age)
+        ages = [min(syn.age_years + EDIT_AGE_SHIFT_YEARS, 68.0), max(syn.age_years - EDIT_AGE_SHIFT_YEARS, 16.0)]
+        targets = [(table[e], syn.age_years, table[e], fit.age_years) for e in EDIT_EXPRESSIONS]
+        shifted = [float(np.clip(fit.age_years + a - syn.age_years, 16, 80)) for a in ages]
+        targets += [(syn.expression, a, fit.detail_expression, b) for a, b in zip(ages, shifted, strict=True)]
+        for code, age, fit_code, fit_age in targets:
             want = gen.render(syn.person, code, age=age)
-            direct = dm.decode(fit.z_id, code, age) * gen.anatomy.face_mask
+            direct = dm.decode(fit.z_id, fit_code, fit_age) * gen.anatomy.face_mask
             edits["unchanged"].append(_rmse(fit.fitted_map_mm, want, face))
+            edits["unchanged_completed"].append(_rmse(completed, want, face))
             edits["direct"].append(_rmse(direct, want, face))
             edits["residual"].append(_rmse(completed + direct - source, want, face))
+            if dm.edit_head is not None:  # the product's residual edit: G's change and the head's local part
+                for key, den in (("residual_head", False), ("residual_head_denoised", True)):
+                    moved = dm.edit(completed, *state, fit_code, fit_age, denoise=den) * gen.anatomy.face_mask
+                    edits[key].append(_rmse(moved, want, face))
         true_v = syn.similarity.apply(limit_vertices(model, syn.identity, syn.expression))
         fit_v = fit.similarity.apply(limit_vertices(model, fit.identity, fit.expression))
         rel = fit.similarity.rotation.T @ syn.similarity.rotation
@@ -142,9 +161,10 @@ def _summary(cases: list[dict]) -> dict:
         vals = [c["rmse_mm"][method][region] for c in cases if c["rmse_mm"][method][region] is not None]
         return float(np.mean(vals)) if vals else None
 
-    out = {f"{m}_{r}_mm": mean(m, r) for m in ("zero", "extracted", "pca128", "sdvae") for r in ("visible", "missing")}
+    methods = [m for m in cases[0]["rmse_mm"]]
+    out = {f"{m}_{r}_mm": mean(m, r) for m in methods for r in ("visible", "missing")}
     out.pop("extracted_missing_mm")
-    for k in ("unchanged", "direct", "residual"):
+    for k in cases[0]["edit_rmse_mm"]:
         out[f"edit_{k}_mm"] = float(np.mean([c["edit_rmse_mm"][k] for c in cases]))
     out["surface_rms_mm"] = float(np.mean([c["surface_rms_mm"] for c in cases]))
     out["rotation_error_deg"] = float(np.mean([c["rotation_error_deg"] for c in cases]))
@@ -154,6 +174,10 @@ def _summary(cases: list[dict]) -> dict:
         "missing_sdvae_below_zero": out["sdvae_missing_mm"] < out["zero_missing_mm"],
         "edit_direct_below_unchanged": out["edit_direct_mm"] < out["edit_unchanged_mm"],
     }
+    if "completed_denoised_visible_mm" in out:
+        t = out["targets"]
+        t["visible_denoised_le_half_zero"] = out["completed_denoised_visible_mm"] <= 0.5 * out["zero_visible_mm"]
+        t["edit_head_below_unchanged_completed"] = out["edit_residual_head_mm"] < out["edit_unchanged_completed_mm"]
     return out
 
 

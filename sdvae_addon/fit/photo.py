@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FitError, ShapeError
+from ..errors import FitCancelled, FitError, ShapeError
 from ..paths import atomic_path, atomic_write_text
 from .image import PhotoFace, PhotoLandmarker, exif_focal, expression_from_blendshapes, load_rgb
 from .image_fit import DEFAULT_FOCAL_MM, Camera, LandmarkFit, fit_landmarks_2d, posed_vertices, project
@@ -62,10 +62,19 @@ def face_vertices(model) -> np.ndarray:
     return np.arange(a, b + 1)
 
 
-def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, detail_model=None) -> PhotoFit:
+def fit_photo(
+    source, config: PhotoFitConfig = PhotoFitConfig(), model=None, detail_model=None, progress=None, cancel=None
+) -> PhotoFit:
     """Fit the face model to a photo: `source` is a path or an (H, W, 3) uint8 RGB array; `detail_model` an
-    api.DetailModel (None: the shipped one, loaded here)."""
+    api.DetailModel (None: the shipped one, loaded here). `progress(stage, fraction)` is told as each stage
+    starts; `cancel()` True stops the fit there with FitCancelled (for a worker thread; nothing is written)."""
     from ..facemodel.ict import load_ict
+
+    def stage(name: str, fraction: float) -> None:
+        if cancel is not None and cancel():
+            raise FitCancelled("Fit to Photo cancelled: nothing was added")
+        if progress is not None:
+            progress(name, fraction)
 
     times: dict[str, float] = {}
     cpu0 = time.process_time()
@@ -76,6 +85,7 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ShapeError(f"expected an (H, W, 3) uint8 picture, got {rgb.shape} {rgb.dtype}")
     times["load"] = time.perf_counter() - t0
+    stage("landmarks", 0.0)
     t0 = time.perf_counter()
     with PhotoLandmarker(config.mediapipe_model, min_face_px=config.min_face_px) as finder:
         face = finder(rgb, what)
@@ -93,9 +103,11 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
         if exif and exif.focal_mm is None and exif.source.startswith("EXIF focal length"):
             warnings.append(f"{exif.source}: using {DEFAULT_FOCAL_MM:g} mm; give the 35 mm-equivalent focal length")
     camera = Camera.for_picture(rgb.shape[1], rgb.shape[0], focal_mm)
+    stage("shape", 0.25)
     fit = fit_landmarks_2d(model, face.landmarks_px, camera, expression0=e0, landmark_vertices=None,
                            iterations=config.iterations)  # fmt: skip
     times.update({f"fit_{k}": v for k, v in fit.seconds.items()})
+    stage("light", 0.5)
     t0 = time.perf_counter()
     verts = posed_vertices(model, fit)
     lighting = fit_lighting(verts, model.topology.triangles(), rgb, camera, face_vertices(model))
@@ -105,6 +117,7 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
     if config.detail:
         from .shading import build_problem, fit_shading_sdvae
 
+        stage("detail", 0.6)
         t0 = time.perf_counter()
         if detail_model is None:
             from ..api import DetailModel
@@ -147,6 +160,7 @@ def fit_photo(source, config: PhotoFitConfig = PhotoFitConfig(), model=None, det
         report["detail"] = dict(detail.stats, age_years=detail.age_years, age_fitted=shading_cfg.fit_age,
                                 levels=shading_cfg.levels, vertices=int(len(problem.base_cm)),
                                 map_rms_mm=float(np.sqrt(np.mean(detail.map_mm**2))))  # fmt: skip
+    stage("done", 1.0)
     return PhotoFit(rgb, face, fit, lighting, verts, e0, age, report, tuple(warnings), detail, problem)
 
 

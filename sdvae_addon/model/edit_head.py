@@ -20,8 +20,14 @@ noise is (D); the others' are structure plus D, and the structure is Δ_p − D.
 bilinearly between block centres when applied. An arbitrary expression code is read as non-negative weights α of
 the presets' codes (c ≈ Σ_p α_p c_p, projected gradient), so H(x; s, t, a) = Σ_p (α_p(t) − α_p(s)) (Δ_p − D)(x, a):
 zero at the source state, linear between presets; `denoise` adds D(x) at every state (for scans and fits, whose
-capture noise the truth does not have). Age edits at one expression get no H (the generator's stream renders each
-person at one age).
+capture noise the truth does not have).
+
+A source at another expression is first taken back to its neutral: per preset, a second local function R_p (the
+"return part", fitted the same way from each clean preset map to the same person's neutral map) gives
+x₀ = x + Σ_p α_p(s) R_p(x), and the structure is read off x₀: H = Σ_p (α_p(t) − α_p(s)) (Δ_p − D)(x₀, a). (Read off
+x itself, a source that already shows an expression's furrows would have them deepened again: from a preset source
+that made edits worse than leaving the map unchanged.) The age part moves the features by the normalised age
+change d and d², fitted on the same person rendered at other ages.
 
 Numpy only (the runtime imports it in stock Blender); fitting draws identities through `model.stream`.
 """
@@ -124,6 +130,7 @@ class EditHead:
     meta: dict
     neutral: int = 0  # the neutral preset: its "change" is what the source's capture noise is (`denoise`)
     age_weights: np.ndarray | None = None  # (L, L, 2F): an age change d (normalised) moves by f·(d k₁ + d² k₂)
+    return_weights: np.ndarray | None = None  # (X, L, L, F): each preset's map back to its neutral (R_p; 0 neutral)
 
     @property
     def size(self) -> int:
@@ -154,22 +161,31 @@ class EditHead:
         d_age = _age_norm(t_ages) - _age_norm(ages) if self.age_weights is not None else np.zeros(b, np.float32)
         moving = self._moving
         presets = self.presets[moving]
-        da = preset_weights(t, presets) - preset_weights(s, presets)  # (B, P)
+        a_s = preset_weights(s, presets)
+        da = preset_weights(t, presets) - a_s  # (B, P)
         structure = self.weights[moving] - self.weights[self.neutral]
         out = np.zeros_like(x)
         for i in range(b):
             active, aging = np.abs(da[i]).max() > 1e-6, abs(float(d_age[i])) > 1e-6
             if not (active or aging or denoise):
                 continue
-            k = np.tensordot(da[i], structure, axes=1) if active else np.zeros_like(self.weights[0])
+            f = features(x[i : i + 1], ages[i : i + 1], self.radius)[0]
+            k = np.zeros_like(self.weights[0])
+            if active:
+                k_struct = np.tensordot(da[i], structure, axes=1)
+                if self.return_weights is not None and a_s[i].max() > 1e-6:  # read the structure off the neutral
+                    back = np.tensordot(a_s[i], self.return_weights[moving], axes=1)
+                    x0 = x[i] + np.einsum("hwf,hwf->hw", f, upsample(back, self.block))
+                    f0 = features(x0[None], ages[i : i + 1], self.radius)[0]
+                    out[i] = np.einsum("hwf,hwf->hw", f0, upsample(k_struct, self.block))
+                else:
+                    k = k + k_struct
             if aging:
                 nf = k.shape[-1]
                 k = k + d_age[i] * self.age_weights[..., :nf] + d_age[i] ** 2 * self.age_weights[..., nf:]
             if denoise:
                 k = k + self.weights[self.neutral]
-            out[i] = np.einsum(
-                "hwf,hwf->hw", features(x[i : i + 1], ages[i : i + 1], self.radius)[0], upsample(k, self.block)
-            )
+            out[i] += np.einsum("hwf,hwf->hw", f, upsample(k, self.block))
         return out[0] if single else out
 
     # ------------------------------------------------------------------------------------------------- files
@@ -189,6 +205,8 @@ class EditHead:
         tensors = {"weights": self.weights.astype(np.float16), "presets": self.presets.astype(np.float32)}
         if self.age_weights is not None:
             tensors["age_weights"] = self.age_weights.astype(np.float16)
+        if self.return_weights is not None:
+            tensors["return_weights"] = self.return_weights.astype(np.float16)
         with atomic_path(path) as tmp:
             save_file(tensors, str(tmp), metadata=metadata)
         return path
@@ -203,7 +221,9 @@ class EditHead:
                 md = f.metadata() or {}
                 weights = f.get_tensor("weights").astype(np.float32)
                 presets = f.get_tensor("presets").astype(np.float32)
-                age_weights = f.get_tensor("age_weights").astype(np.float32) if "age_weights" in f.keys() else None
+                keys = set(f.keys())
+                age_weights = f.get_tensor("age_weights").astype(np.float32) if "age_weights" in keys else None
+                back = f.get_tensor("return_weights").astype(np.float32) if "return_weights" in keys else None
         except Exception as e:  # safetensors raises its own SafetensorError
             raise CheckpointError(f"{path} is not a readable edit head ({type(e).__name__}: {e})") from None
         if md.get("format") != FORMAT:
@@ -222,13 +242,17 @@ class EditHead:
                 json.loads(md.get("meta", "{}")),
                 int(config["neutral"]),
                 age_weights,
+                back,
             )
         except (KeyError, ValueError) as e:
             raise CheckpointError(f"{path}: its settings cannot be read ({e}); the file is damaged") from None
         nf = 2 * (2 * head.radius + 1) ** 2 + 2
         if weights.ndim != 4 or weights.shape[-1] != nf or weights.shape[0] != len(presets):
             raise CheckpointError(f"{path}: weights of shape {weights.shape} do not match its settings")
-        if not (np.isfinite(weights).all() and np.isfinite(presets).all()):
+        if back is not None and back.shape != weights.shape:
+            raise CheckpointError(f"{path}: return weights of shape {back.shape} do not match its weights")
+        finite = np.isfinite(weights).all() and np.isfinite(presets).all()
+        if not (finite and (back is None or np.isfinite(back).all())):
             raise CheckpointError(f"{path} holds NaN or infinity: it is damaged")
         return head
 
@@ -323,6 +347,7 @@ def fit_edit_head(
     the source's capture noise (zero for a clean source)."""
     table = np.asarray(table, np.float32)
     acc = ages = None
+    back: list[_Accumulator] = []  # the return part: one per preset (its own sources, so its own normal matrix)
     for item in identities:
         source, targets, age = np.asarray(item[0], np.float32), np.asarray(item[1], np.float32), float(item[2])
         if targets.shape[0] != len(table):
@@ -330,15 +355,29 @@ def fit_edit_head(
         if acc is None:
             acc = _Accumulator(source.shape[-1], len(table), block, radius)
         acc.add(source, targets - source, age)
-        if len(item) > 3:  # the same person at other ages (at neutral): the age part
+        if len(item) > 3:  # a clean source: the same person at other ages (the age part), and back from each preset
             ages = ages or _AgeAccumulator(source.shape[-1], block, radius)
             ages.add_ages(source, age, np.asarray(item[3], np.float32), item[4])
+            back = back or [_Accumulator(source.shape[-1], 1, block, radius) for _ in table]
+            for p, preset_map in enumerate(targets):
+                if p != neutral:
+                    back[p].add(preset_map, (targets[neutral] - preset_map)[None], age)
     if acc is None or acc.identities < 2:
         raise ShapeError("the edit head needs at least 2 identities")
     meta = dict(meta or {}, identities=acc.identities, ridge=ridge, age_identities=ages.identities if ages else 0)
     names = tuple(str(n) for n in expression_names)
     age_weights = ages.solve(ridge)[0] if ages is not None and ages.identities >= 2 else None
-    return EditHead(acc.solve(ridge), table, names, tuple(code_names), block, radius, meta, int(neutral), age_weights)
+    weights = acc.solve(ridge)
+    return_weights = None
+    if back and back[(neutral + 1) % len(table)].identities >= 2:
+        return_weights = np.zeros_like(weights)
+        for p, a in enumerate(back):
+            if p != neutral:
+                return_weights[p] = a.solve(ridge)[0]
+    meta["return_identities"] = back[(neutral + 1) % len(table)].identities if back else 0
+    return EditHead(
+        weights, table, names, tuple(code_names), block, radius, meta, int(neutral), age_weights, return_weights
+    )
 
 
 def stream_identities(corpus, count: int, workers: int = 1, seed: int | None = None, progress=None):

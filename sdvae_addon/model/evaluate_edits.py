@@ -46,7 +46,7 @@ SOURCE_TOLERANCE_MM = 1e-3  # the corpus map is the source when it is this close
 METHODS = ("unchanged", "zero", "mean map", "mean delta", "direct", "residual")
 HEAD_METHOD = "residual + head"  # scored when the codec has an edit head (`edit_head.py`)
 DENOISE_METHOD = "residual + head, denoised"  # the same with the head's denoising (for scans and fits)
-KINDS = ("expression", "older", "younger")
+KINDS = ("expression", "older", "younger", "from expression")
 
 
 class Codec(Protocol):
@@ -266,7 +266,7 @@ def edit_scores(
     source_rms, sources_from = [], {"corpus": 0, "render": 0}
     swap = dict(own=0.0, swapped=0.0, truth=0.0, signal=0.0, truth_diff=0.0, texels=0, pairs=0)
     prev = None  # (person, z) of the previous test identity, for the code swap
-    for ident in test_ids:
+    for position, ident in enumerate(test_ids):
         rows = _identity_rows(corpus, ident)
         codes = corpus.code[rows].astype(np.float32)  # (X, E), row e = expression e
         age = float(corpus.age[rows[neutral]])
@@ -338,6 +338,27 @@ def edit_scores(
             acc["texels"] += int(mask.sum())
             for k, v in preds.items():
                 acc[k] += float(np.square(v[e][mask] - truth[e][mask].astype(np.float64)).sum())
+        # From an expression: the source shows preset p (cycled over the identities), moved to every other preset
+        # and to neutral (what a scan, photo or fit at an expression asks of an edit).
+        p = expr[position % len(expr)]
+        others = [e for e in range(n_expr) if e != p]
+        xp = gen.render(person, codes[p], age, capture=None if source_kind == "expected" else p)
+        gp = codec.decode(np.repeat(codec.encode(xp[None]), len(others) + 1, 0), codes[[p] + others],
+                          np.full(len(others) + 1, age, np.float32))  # fmt: skip
+        from_p = {
+            "unchanged": xp,
+            "zero": np.zeros_like(xp),
+            "mean map": baselines.mean_map_mm,
+            "mean delta": xp + baselines.expression_delta_mm[others] - baselines.expression_delta_mm[p],
+            "direct": gp[1:],
+            "residual": residual_edit(xp, gp[1:], gp[0]),
+        }
+        if head is not None:
+            sources, ages = np.repeat(xp[None], len(others), 0), np.full(len(others), age, np.float32)
+            for name, denoise in ((HEAD_METHOD, False), (DENOISE_METHOD, True)):
+                from_p[name] = from_p["residual"] + head.change(sources, codes[p], codes[others], ages, denoise)
+        from_p = {k: np.broadcast_to(v, (len(others), *xp.shape)) for k, v in from_p.items()}
+        kinds["from expression"].add(from_p, truth[others], xp, mask, weights)
         recon_sse += float(np.square(g[neutral][mask] - truth[neutral][mask].astype(np.float64)).sum())
         recon_texels += int(mask.sum())
         prev = (person, z)
@@ -453,8 +474,15 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
             f"{edits['band_texels'][1]:g} texels. Captured = Σ⟨Δp, Δt⟩ / Σ‖Δt‖² (share of the true change reproduced); "
             "R² = 1 − Σ‖p − y‖² / Σ‖Δt‖² (0 = as good as leaving the map unchanged).",
         ]
-        titles = {"expression": "expression edits", "older": "older", "younger": "younger"}
+        titles = {
+            "expression": "expression edits",
+            "older": "older",
+            "younger": "younger",
+            "from expression": "from an expression (source at a preset, to every other and to neutral)",
+        }
         for kind, r in edits["kinds"].items():
+            if kind not in titles:  # a report from before that kind
+                continue
             extra = ""
             if "mean_abs_delta_age_years" in r:
                 extra = f", mean |Δage| {r['mean_abs_delta_age_years']:.1f} years"
