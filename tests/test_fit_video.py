@@ -254,6 +254,12 @@ def test_track_detail_step_writes_z_id_reused_by_a_rerun(clip, ict_model, tmp_pa
     off = json.loads((out / "params.json").read_text())
     assert off["z_id"] is None and all(f["age_years"] == DEFAULT_AGE for f in off["frames"])
     assert off["frames"] == [dict(f, age_years=DEFAULT_AGE) for f in params["frames"]]
+    # another checkpoint (its file's digest) fits the detail again rather than reusing the other model's code
+    from sdvae_addon.fit import video
+
+    monkeypatch.setattr(video, "_checkpoint_digest", lambda dm: "0" * 64)
+    with pytest.raises(AssertionError, match="ran again"):
+        track_video(clip, out, cfg, model=ict_model, detail_model=detail_model)
 
 
 def test_track_command_reports_bad_input(tmp_path, capsys):

@@ -311,10 +311,20 @@ def _identity_stage(model, camera, records, config, paths, key) -> dict:
     return saved
 
 
-def _detail_key(key: str, config: TrackConfig) -> str:
+def _detail_key(key: str, config: TrackConfig, checkpoint: str) -> str:
+    """The detail stage's inputs: the track, its settings and the detail model (`checkpoint`: its file's SHA-256),
+    so a rerun with another checkpoint fits again instead of reusing the other model's code."""
     from ..farm.manifest import inputs_hash
 
-    return inputs_hash(track=key, keyframes=config.detail_keyframes, shading=dataclasses.asdict(config.shading))
+    return inputs_hash(track=key, keyframes=config.detail_keyframes, shading=dataclasses.asdict(config.shading),
+                       checkpoint=checkpoint)  # fmt: skip
+
+
+def _checkpoint_digest(detail_model) -> str:
+    from ..paths import sha256_file
+
+    source = Path(str(detail_model.source))
+    return sha256_file(source) if source.is_file() else str(source)
 
 
 def _detail_stage(info, model, camera, records, identity, config, paths, key, stats,
@@ -325,7 +335,13 @@ def _detail_stage(info, model, camera, records, identity, config, paths, key, st
     when switched off; a dict with `z_id` None and a `warning` when too little of the face is usable."""
     if not config.detail:
         return None
-    dkey = _detail_key(key, config)
+    t0 = time.perf_counter()
+    if detail_model is None:
+        from ..api import DetailModel
+
+        detail_model = DetailModel.load("default")
+    load_s = time.perf_counter() - t0
+    dkey = _detail_key(key, config, _checkpoint_digest(detail_model))
     saved = identity.get("detail")
     if saved is not None and saved.get("inputs") == dkey:
         stats["detail_reused"] = True
@@ -357,12 +373,7 @@ def _detail_stage(info, model, camera, records, identity, config, paths, key, st
         problems.append(build_problem(model, verts, lighting, rgb, camera, cfg))
         expressions.append(p[POSE_DIMS:])
     times["problems"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    if detail_model is None:
-        from ..api import DetailModel
-
-        detail_model = DetailModel.load("default")
-    times["load_detail_model"] = time.perf_counter() - t0
+    times["load_detail_model"] = load_s
     t0 = time.perf_counter()
     detail: dict = {"inputs": dkey, "keyframes": [keys[k] for k in best], "age_fitted": cfg.fit_age}
     import torch
