@@ -70,10 +70,10 @@ default-checkpoint: $(STAMP)
 	$(PY) -m sdvae_addon prior --run $(RUN) --data $(CORPUS)
 	$(PY) -m sdvae_addon export --run $(RUN) --name default --force
 
-# The shipped edit head (the local part of residual edits, model/edit_head.py): 1,000 fresh stream identities,
-# about 16 minutes of generation on 2 workers and 2 of fitting; independent of the checkpoint's weights.
+# The shipped edit head (the local part of residual edits, model/edit_head.py): 600 fresh stream identities,
+# about 6.5 minutes here, generation on 2 workers included; independent of the checkpoint's weights.
 edit-head: $(STAMP)
-	$(PY) -m sdvae_addon edit-head --data $(CORPUS) --identities 1000 --workers 2 \
+	$(PY) -m sdvae_addon edit-head --data $(CORPUS) --identities 600 --workers 2 \
 		--out sdvae_addon/checkpoints/default.edit.safetensors
 
 lint: $(STAMP)

@@ -187,7 +187,18 @@ def test_scan_detail_option_keeps_measured_detail(scene_with_scan, fake_core, ad
     fake_core(fn)
     path = _landmarks_file(tmp_path, ob, ict_model)
     assert bpy.ops.sdvae.fit_scan(landmarks_file=str(path), detail="SCAN") == {"FINISHED"}
-    shown = addon.bridge.face_object.read_map(bpy.context.active_object.sdvae.image)
+    face = bpy.context.active_object
+    # the scan's detail is its source map, its scanner noise taken out at every state (Denoise Source, on for it)
+    assert face.sdvae.denoise_source
+    rt = addon.bridge.live.runtime("default")
+    source = np.where(fit.mask, fit.extracted_map_mm, fit.fitted_map_mm).astype(np.float32)
+    code = np.asarray(fit.expression, np.float32)
+    want = source + rt.edit_head.change(source, code, code, fit.age_years, denoise=True)
+    shown = addon.bridge.face_object.read_map(face.sdvae.image)
+    np.testing.assert_allclose(shown, want, atol=1e-5)
+    assert np.abs(shown - source).max() > 1e-3  # the denoising did something
+    face.sdvae.denoise_source = False  # off: exactly the measured detail where it was measured
+    shown = addon.bridge.face_object.read_map(face.sdvae.image)
     np.testing.assert_allclose(shown[fit.mask], fit.extracted_map_mm[fit.mask], atol=1e-6)
     np.testing.assert_allclose(shown[~fit.mask], fit.fitted_map_mm[~fit.mask], atol=1e-6)
 

@@ -362,3 +362,26 @@ def test_lee_perry_smith_with_automatic_landmarks(ict_model, detail_model):
     for q in ("median", "p90"):
         assert d["with_extracted_map"][q] < 0.9 * d["before_details"][q]
         assert abs(d["after_details"][q] - d["before_details"][q]) < 0.02 * d["before_details"][q]
+
+
+def test_eval_fit_scan_scores_the_products_maps_and_edits(tmp_path):
+    """`eval-fit scan` on one small case: every method's region errors, the edit test's methods (the product's
+    edit with the shipped edit head among them), targets that follow from the figures, and the report files."""
+    from sdvae_addon.fit.evaluate import EvalConfig, evaluate_scan_fits, write_report
+
+    r = evaluate_scan_fits(EvalConfig(cases=1, levels=1, pca_latent=16, pca_identities=2))
+    case, s = r["cases"][0], r["summary"]
+    assert set(case["rmse_mm"]) == {"zero", "extracted", "pca128", "sdvae", "completed_denoised"}
+    assert set(case["edit_rmse_mm"]) == {"unchanged", "unchanged_completed", "direct", "residual", "residual_head",
+                                         "residual_head_denoised"}  # fmt: skip
+    # the scan's own detail is real detail: extracted and denoised well below the zero map where it was measured
+    zero = case["rmse_mm"]["zero"]["visible"]
+    assert case["rmse_mm"]["extracted"]["visible"] < 0.85 * zero
+    assert case["rmse_mm"]["completed_denoised"]["visible"] < 0.85 * zero
+    # editing the completed map beats leaving the decoded map unchanged (the scan's detail is kept)
+    assert case["edit_rmse_mm"]["residual_head_denoised"] < case["edit_rmse_mm"]["unchanged"]
+    t = s["targets"]
+    assert t["visible_denoised_le_half_zero"] == (s["completed_denoised_visible_mm"] <= 0.5 * s["zero_visible_mm"])
+    assert t["edit_head_below_unchanged_completed"] == (s["edit_residual_head_mm"] < s["edit_unchanged_completed_mm"])
+    files = write_report(r, tmp_path / "scan.json")
+    assert json.loads(files[0].read_text())["summary"] == s and files[1].stat().st_size > 10_000

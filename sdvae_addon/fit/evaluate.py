@@ -92,26 +92,27 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
             },  # fmt: skip
         }
         completed = fit.completed_map_mm
-        state = (fit.z_id, fit.detail_expression, fit.age_years)
+        # The edit source's state as Fit to Scan sets it: the large-scale fit's expression and the fitted age.
+        state = (fit.z_id, fit.expression, fit.age_years)
         if dm.edit_head is not None:  # what Fit to Scan gives with Denoise Source: the scan's noise taken out
-            clean = dm.edit(completed, *state, fit.detail_expression, fit.age_years, denoise=True)
+            clean = dm.edit(completed, *state, fit.expression, fit.age_years, denoise=True)
             clean = clean * gen.anatomy.face_mask
             rows["completed_denoised"] = {
                 "visible": _rmse(clean, truth, visible),
                 "missing": _rmse(clean, truth, missing),
             }  # fmt: skip
         # The edit test: other expressions and ages of the same person, against the generator's truth.
-        source = dm.decode(fit.z_id, fit.detail_expression, fit.age_years) * gen.anatomy.face_mask
+        source = dm.decode(*state) * gen.anatomy.face_mask
         edits = {"unchanged": [], "unchanged_completed": [], "direct": [], "residual": []}
         if dm.edit_head is not None:
             edits |= {"residual_head": [], "residual_head_denoised": []}
-        # Each edit as a user makes it: from the fitted state (its expression and age) to a preset expression at
+        # Each edit as a user makes it: from the source state (expression and age) to a preset expression at
         # the fitted age, or the fitted expression 25 years older or younger; the truth is the same edit of the
         # true state. (truth code, truth age, model code, model age)
         ages = [min(syn.age_years + EDIT_AGE_SHIFT_YEARS, 68.0), max(syn.age_years - EDIT_AGE_SHIFT_YEARS, 16.0)]
         targets = [(table[e], syn.age_years, table[e], fit.age_years) for e in EDIT_EXPRESSIONS]
         shifted = [float(np.clip(fit.age_years + a - syn.age_years, 16, 80)) for a in ages]
-        targets += [(syn.expression, a, fit.detail_expression, b) for a, b in zip(ages, shifted, strict=True)]
+        targets += [(syn.expression, a, fit.expression, b) for a, b in zip(ages, shifted, strict=True)]
         for code, age, fit_code, fit_age in targets:
             want = gen.render(syn.person, code, age=age)
             direct = dm.decode(fit.z_id, fit_code, fit_age) * gen.anatomy.face_mask
@@ -144,7 +145,8 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
             "time_s": fit.report["time_s"],
         }
         cases.append(case)
-        pictures.append((truth, fit.extracted_map_mm, pca_map, fit.fitted_map_mm, fit.mask, syn.missing, hole))
+        shown = clean if dm.edit_head is not None else completed  # what Fit to Scan's Scan detail shows
+        pictures.append((truth, fit.extracted_map_mm, pca_map, fit.fitted_map_mm, shown, fit.mask, syn.missing, hole))
         say(f"case {k} ({hole}, {syn.units}, {len(syn.scan.vertices):,} vertices): visible zero/extracted/PCA/SDVAE "
             + "/".join(f"{rows[m]['visible']:.4f}" for m in ("zero", "extracted", "pca128", "sdvae"))
             + " mm, missing zero/PCA/SDVAE "
@@ -182,7 +184,8 @@ def _summary(cases: list[dict]) -> dict:
 
 
 def write_report(report: dict, out: Path) -> list[Path]:
-    """REPORT.json and REPORT.png (one case per row: truth, extracted, PCA-128 fit, SDVAE fit, mask), atomically."""
+    """REPORT.json and REPORT.png (one case per row: truth, extracted, PCA-128 fit, SDVAE fit, the completed map
+    denoised, mask), atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -192,14 +195,14 @@ def write_report(report: dict, out: Path) -> list[Path]:
     data = {k: v for k, v in report.items() if not k.startswith("_")}
     atomic_write_text(out, json.dumps(data, indent=1) + "\n")
     pics = report["_pictures"]
-    fig, axes = plt.subplots(len(pics), 5, figsize=(10, 2.1 * len(pics)), squeeze=False)
-    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "valid (light), hole (dark)")
-    for row, (truth, ex, pca_map, fitted, mask, missing, hole) in zip(axes, pics, strict=True):
-        for ax, img, title in zip(row[:4], (truth, ex, pca_map, fitted), titles[:4], strict=True):
+    fig, axes = plt.subplots(len(pics), 6, figsize=(12, 2.1 * len(pics)), squeeze=False)
+    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "completed, denoised", "valid (light), hole (dark)")
+    for row, (truth, ex, pca_map, fitted, shown, mask, missing, hole) in zip(axes, pics, strict=True):
+        for ax, img, title in zip(row[:5], (truth, ex, pca_map, fitted, shown), titles[:5], strict=True):
             ax.imshow(img, origin="lower", cmap="RdBu_r", vmin=-0.12, vmax=0.12)
             ax.set_title(title, fontsize=8)
-        row[4].imshow(mask * 1.0 + missing * 0.4, origin="lower", cmap="gray", vmin=0, vmax=1.4)
-        row[4].set_title(f"{titles[4]}: {hole}", fontsize=8)
+        row[5].imshow(mask * 1.0 + missing * 0.4, origin="lower", cmap="gray", vmin=0, vmax=1.4)
+        row[5].set_title(f"{titles[5]}: {hole}", fontsize=8)
         for ax in row:
             ax.set_axis_off()
     fig.suptitle("eval-fit scan: detail maps (mm, ±0.12), forehead up", fontsize=9)
