@@ -5,7 +5,7 @@ a worker thread from the UI (progress in the status bar, Esc cancels) and inline
 from __future__ import annotations
 
 import bpy
-from bpy.props import EnumProperty, IntProperty, StringProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..bridge.dependencies import status_text
 from ..sdvae_addon.errors import SdvaeError
@@ -35,6 +35,9 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
     units: EnumProperty(name="Units", items=_UNITS, default="auto")
     checkpoint: StringProperty(name="Checkpoint", default="default", description="SDVAE checkpoint name or path")
     iterations: IntProperty(name="Iterations", default=0, min=0, description="LBFGS iterations per stage (0: default)")
+    age_years: FloatProperty(name="Age", default=0.0, min=0.0, max=100.0,
+                             description="The person's age when known, kept by the detail fit (0: fitted; fitted "
+                                         "ages are unreliable with the shipped checkpoint)")  # fmt: skip
     subdivision_level: IntProperty(name="Subdivision", default=1, min=0, max=4)
     detail: EnumProperty(
         name="Detail",
@@ -90,10 +93,12 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
             )
             landmarks = found.points
         checkpoint, iterations, units = self.checkpoint or "default", self.iterations or None, self.units
+        age = self.age_years or None
 
         def fit(progress=None, cancel=None):
             return core.fit_scan(scan, landmarks=landmarks, checkpoint=checkpoint, iterations=iterations,
-                                 units=units, progress=progress, cancel=cancel, face_model=model)  # fmt: skip
+                                 units=units, age_years=age, progress=progress, cancel=cancel,
+                                 face_model=model)  # fmt: skip
 
         return ob, model, fit
 

@@ -81,7 +81,7 @@ def _fake_fit(model, similarity, latent, *, fail=None, seen=None):
     def fit_scan(scan, *, landmarks=None, checkpoint="default", iterations=None, units="auto", progress=None,
                  cancel=None, **kw):  # fmt: skip
         if seen is not None:
-            seen.update(scan=scan, landmarks=landmarks, units=units, checkpoint=checkpoint)
+            seen.update(scan=scan, landmarks=landmarks, units=units, checkpoint=checkpoint, **kw)
         for f in (0.0, 0.5, 1.0):
             if progress:
                 progress("fake", f)
@@ -144,12 +144,12 @@ def test_fit_scan_builds_an_aligned_editable_face(scene_with_scan, fake_core, ad
     fn, fit = _fake_fit(ict_model, sim, latent, seen=seen)
     fake_core(fn)
     path = _landmarks_file(tmp_path, ob, ict_model)
-    assert bpy.ops.sdvae.fit_scan(landmarks_file=str(path), units="m") == {"FINISHED"}
+    assert bpy.ops.sdvae.fit_scan(landmarks_file=str(path), units="m", age_years=52.0) == {"FINISHED"}
     face = bpy.context.active_object
     assert face is not ob and face.sdvae.is_face and face.name == "Scan SDVAE"
     # What the core got: the scan's evaluated mesh (the modifier's lift included) in its local space, the file's
-    # landmarks, the unit.
-    assert seen["units"] == "m"
+    # landmarks, the unit, the known age (0 would be "fit it": None).
+    assert seen["units"] == "m" and seen["age_years"] == 52.0
     used = np.unique(np.array([p.vertices[:] for p in ob.data.polygons]))  # the core drops loose vertices
     np.testing.assert_array_equal(used, np.arange(len(used)))
     np.testing.assert_allclose(seen["scan"].vertices, before_co[used] + [0.0, 0.0, LIFT], atol=1e-6)
@@ -257,6 +257,7 @@ def test_automatic_landmarks_in_blender(scene_with_scan, fake_core, addon, ict_m
     fake_core(fn)
     before_scenes = len(bpy.data.scenes)
     assert bpy.ops.sdvae.fit_scan() == {"FINISHED"}
+    assert seen["age_years"] is None  # Age 0: fitted
     lm = seen["landmarks"]
     co = _evaluated_local(ob)[ict_model.landmark_vertices]
     err_mm = np.linalg.norm(lm - co, axis=1) / sim[0] * 10.0

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sdvae_addon.errors import FitCancelled, FitError, InputFileError, UnitsError
+from sdvae_addon.errors import FitCancelled, FitError, InputFileError, ShapeError, UnitsError
 
 ROOT = Path(__file__).resolve().parent.parent
 LPS = ROOT.parent / "shared" / "assets" / "scans" / "LeePerrySmith" / "LeePerrySmith.glb"
@@ -385,3 +385,20 @@ def test_eval_fit_scan_scores_the_products_maps_and_edits(tmp_path):
     assert t["edit_head_below_unchanged_completed"] == (s["edit_residual_head_mm"] < s["edit_unchanged_completed_mm"])
     files = write_report(r, tmp_path / "scan.json")
     assert json.loads(files[0].read_text())["summary"] == s and files[1].stat().st_size > 10_000
+
+
+def test_detail_fit_keeps_a_known_age(detail_model):
+    """`fit-scan --age`: the detail fit holds the given age (and still fits the code); without it the age moves."""
+    from sdvae_addon.fit.detail_fit import DetailConfig, fit_sdvae
+
+    rng = np.random.default_rng(3)
+    e = len(detail_model.expression_names)
+    target = detail_model.decode(rng.normal(0, 1, detail_model.latent).astype(np.float32), np.zeros(e), 62.0)
+    mask = np.ones(target.shape, bool)
+    cfg = DetailConfig(iterations=2)
+    held = fit_sdvae(detail_model, target, mask, np.zeros(e), dataclasses.replace(cfg, age_years=57.0))
+    free = fit_sdvae(detail_model, target, mask, np.zeros(e), cfg)
+    assert held.age_years == 57.0 and free.age_years != 57.0
+    assert held.stats["rmse_valid_mm"] < np.sqrt(np.mean(target**2))  # the code was fitted all the same
+    with pytest.raises(ShapeError, match="age"):
+        fit_sdvae(detail_model, target, mask, np.zeros(e), dataclasses.replace(cfg, age_years=500.0))

@@ -179,6 +179,6 @@ def fit_scan_file(scan: Path, landmarks: Path | None, out_dir: Path, options: di
     s = load_scan(scan, units=units)
     fit = fit_scan(
         s, landmarks=read_landmarks(landmarks) if landmarks else None, checkpoint=options.get("checkpoint", "default"),
-        iterations=options.get("iterations"), units=units,
+        iterations=options.get("iterations"), units=units, age_years=options.get("age_years"),
     )  # fmt: skip
     return write_fit(fit, out_dir)

@@ -50,6 +50,8 @@ def _fit_folder(args) -> int:
     if args.index is not None and args.all:
         raise SdvaeError("give --index I (one input, a farm task) or --all (every input), not both")
     options = {"units": args.units, "iterations": args.iterations, "checkpoint": args.checkpoint}
+    if args.age is not None:
+        options["age_years"] = args.age
     s = run_folder(args.folder, args.out, index=args.index, options=options, force=args.force, log=_printer())
     print(f"fit-scan --folder: {len(s['done'])} fitted, {len(s['skipped'])} skipped (verified), "
           f"{len(s['failed'])} failed; summary {s['summary_file']}", file=sys.stderr)  # fmt: skip
@@ -75,7 +77,7 @@ def _fit_one(args) -> int:
     try:
         fit = fit_scan(
             scan, landmarks=landmarks, checkpoint=args.checkpoint, iterations=args.iterations, units=args.units,
-            progress=progress,
+            age_years=args.age, progress=progress,
         )  # fmt: skip
     finally:
         bar.close()
@@ -104,7 +106,7 @@ def cmd_eval_fit(args) -> int:
         return _eval_image(args)
     from .evaluate import EvalConfig, evaluate_scan_fits, write_report
 
-    cfg = EvalConfig(cases=args.cases, seed=args.seed, levels=args.levels)
+    cfg = EvalConfig(cases=args.cases, seed=args.seed, levels=args.levels, known_age=args.known_age)
     report = evaluate_scan_fits(cfg, checkpoint=args.checkpoint, progress=_printer())
     out = Path(args.out)
     paths = write_report(report, out)
@@ -138,6 +140,12 @@ def _printer():
     return show
 
 
+def _age(text: str) -> float:
+    from .image_commands import _age as parse_age
+
+    return parse_age(text)
+
+
 def add_parsers(sub, whole) -> None:
     """Register fit-scan and eval-fit on the CLI's subparsers (`whole` is cli._whole)."""
 
@@ -158,6 +166,9 @@ def add_parsers(sub, whole) -> None:
                    "unit, scaled by the face model)")  # fmt: skip
     p.add_argument("--checkpoint", default="default", help="detail model: a shipped name, .safetensors or run folder")
     p.add_argument("--iterations", type=whole(1), metavar="N", help="LBFGS iterations per stage (default: built in)")
+    p.add_argument("--age", type=_age, metavar="YEARS",
+                   help="the person's age, when known: the detail fit keeps it instead of fitting it (age edits then "
+                   "start from the right age; fitted ages are unreliable with the shipped checkpoint)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report (with --folder: the summary) as JSON")
     b = p.add_argument_group(
         "batch fit (--folder)",
@@ -188,6 +199,8 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--out", required=True, metavar="REPORT", help="report file (.json); the picture goes beside it")
     p.add_argument("--cases", type=whole(1), default=4, help="number of synthetic scans or photos (default 4)")
     p.add_argument("--seed", type=whole(0), default=0, help="seed of the cases (default 0)")
+    p.add_argument("--known-age", action="store_true",
+                   help="scan: give each fit the scan's true age (fit-scan --age) instead of fitting it")  # fmt: skip
     p.add_argument("--levels", type=whole(1), default=2, help="subdivision of the synthetic scans (default 2)")
     p.add_argument("--checkpoint", default="default", help="detail model")
     p.add_argument(

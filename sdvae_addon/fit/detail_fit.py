@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..model import AGE_MAX, AGE_MIN, normalise_age
+from ..model import AGE_MAX, AGE_MIN, check_age, normalise_age
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,6 +25,7 @@ class DetailConfig:
     noise_mm: float = 0.03  # σ: extraction noise of one texel
     code_sigma: float = 0.3  # σ_c: how far the detail's expression may move from the large-scale expression
     start_ages_years: tuple[float, ...] = (22.0, 38.0, 55.0)
+    age_years: float | None = None  # the person's age when known: held there, not fitted (None: fitted)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,12 +78,15 @@ def fit_sdvae(
             z, _ = net.encode(x)
             c = c0.clone()
             ages = [float(normalise_age(a)) for a in config.start_ages_years]
+        if config.age_years is not None:
+            ages = [float(normalise_age(check_age(config.age_years)))]
         best = min(ages, key=lambda a: float(energy(z, c, torch.tensor([a]))[0]))
     z = z.clone().requires_grad_(True)
     c = c.clone().requires_grad_(True)
-    a = torch.tensor([best], requires_grad=True)
+    fit_age = config.age_years is None
+    a = torch.tensor([best], requires_grad=fit_age)
     iters = config.iterations if start is None else config.refine_iterations
-    opt = torch.optim.LBFGS([z, c, a], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe")
+    opt = torch.optim.LBFGS([z, c, a] if fit_age else [z, c], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe")
     calls = [0]
 
     def closure():
@@ -102,7 +106,7 @@ def fit_sdvae(
     fitted = g[0, 0].numpy().astype(np.float32)
     rmse = float(np.sqrt(np.mean((fitted - target_mm)[mask] ** 2))) if mask.any() else float("nan")
     stats = {"energy": float(e), "rmse_valid_mm": rmse, "evaluations": calls[0]}
-    age = _unnormalise(float(a.detach()))
+    age = _unnormalise(float(a.detach())) if fit_age else float(config.age_years)
     return DetailFit(z[0].detach().numpy().copy(), c[0].detach().numpy().copy(), age, fitted, stats)
 
 

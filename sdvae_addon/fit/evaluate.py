@@ -31,6 +31,7 @@ class EvalConfig:
     levels: int = 2  # subdivision of the synthetic scans (2: ~170k vertices before decimation)
     pca_latent: int = 128
     pca_identities: int = 16  # x 20 expressions of the training seed
+    known_age: bool = False  # give each fit the true age (`fit-scan --age`) instead of fitting it
 
 
 def _rmse(a, b, mask) -> float | None:
@@ -77,7 +78,8 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
             model, gen, seed=cfg.seed * 1000 + k, levels=cfg.levels, hole=hole,
             decimate_mm=float(rng.uniform(0.5, 0.9)) if k % 2 else None,
         )  # fmt: skip
-        fit = fit_scan(syn.scan, landmarks=syn.landmarks, face_model=model, detail_model=dm)
+        fit = fit_scan(syn.scan, landmarks=syn.landmarks, face_model=model, detail_model=dm,
+                       age_years=syn.age_years if cfg.known_age else None)  # fmt: skip
         truth = syn.map_mm
         visible = fit.mask & face & ~syn.missing
         missing = face & syn.missing

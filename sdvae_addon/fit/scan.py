@@ -132,6 +132,7 @@ def fit_scan(
     checkpoint="default",
     iterations: int | None = None,
     units: str = "auto",
+    age_years: float | None = None,
     progress: Callable[[str, float], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     config: FitConfig | None = None,
@@ -149,11 +150,15 @@ def fit_scan(
         iterations: LBFGS iterations per stage (None: the defaults of FitConfig).
         units: "auto" (the scan's declared unit, else guessed from the face's size), "mm", "cm", "m", or "face"
             (a scan without a real unit: the face model's size sets the scale).
+        age_years: the person's age when known: the detail fit holds it there (None: fitted with the rest; a weak
+            detail model fits ages poorly, see the README).
         progress: progress(stage, fraction of the whole fit); cancel: returns True to abort (FitCancelled).
     Raises FitError (no landmarks, a face that cannot be found), UnitsError, FitCancelled, InputFileError.
     """
     check_units(units)
     cfg = (config or FitConfig()).with_iterations(iterations)
+    if age_years is not None:
+        cfg = dataclasses.replace(cfg, detail=dataclasses.replace(cfg.detail, age_years=float(age_years)))
     clock = _Clock(progress, cancel, total=2 + 3 * cfg.rounds + 1)
     t_start = time.perf_counter()
     warnings = list(scan.notes)
@@ -234,6 +239,7 @@ def fit_scan(
         "rejected_texels": extraction.rejected,
         "detail_rmse_valid_mm": detail.stats["rmse_valid_mm"],
         "age_years": detail.age_years,
+        "age_given": cfg.detail.age_years is not None,
         "scan_to_surface_mm": dist,
         "time_s": {k: round(v, 3) for k, v in clock.times.items()},
         "warnings": warnings,
