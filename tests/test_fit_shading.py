@@ -122,14 +122,15 @@ def test_fit_recovers_a_map_from_its_own_shading(ict_model, detail_model):
         target = shading._Energy(p).rendered(torch.as_tensor(truth)).numpy().astype(np.float64)
     target += np.random.default_rng(0).normal(size=target.shape) * 0.005
     p = dataclasses.replace(p, target=target)
-    fit = shading.fit_shading_sdvae(p, detail_model, expression, 40.0, shading.ShadingConfig(iterations=8))
+    fit = shading.fit_shading_sdvae(p, detail_model, expression, 40.0, shading.ShadingConfig(iterations=40))
     vis = shading.visible_texels(p, 256)
     zero = float(np.sqrt(np.mean(truth[vis] ** 2)))
     err = float(np.sqrt(np.mean((fit.map_mm - truth)[vis] ** 2)))
     print(f"zero {zero:.4f} mm, fit {err:.4f} mm, age {fit.age_years:.1f}, {fit.stats}")
-    # measured (8 iterations): 0.093 -> 0.062 mm, pair MSE 0.0022 -> 0.00069 (0.31x; 0.00036 before the fit took
-    # several pictures at once); age 68 for a truth of 60
-    assert err < 0.75 * zero and fit.stats["pair_mse_fit"] < 0.4 * fit.stats["pair_mse_zero"]
+    # measured (40 iterations): 0.093 -> 0.015 mm, pair MSE 0.028x the zero map's, age 67-68 for a truth of 60,
+    # with one torch thread and with two. At the default 10 (an early stop: on Cycles renders 40 fit worse) the same
+    # fit stops at 0.058 or 0.062 mm (0.16x or 0.31x pair MSE, depending on the threads' rounding).
+    assert err < 0.3 * zero and fit.stats["pair_mse_fit"] < 0.1 * fit.stats["pair_mse_zero"]
     assert fit.age_years > 45.0  # the deep wrinkles of 60 are not explained by a young face
     assert vis.sum() > 20000
 

@@ -36,7 +36,10 @@ MIN_PAIRS = 500  # fewer usable pairs (a tiny, hidden or unlit face) say nothing
 @dataclasses.dataclass(frozen=True)
 class ShadingConfig:
     levels: int = 1  # subdivision of the face (1: ~37k face vertices, about a photo pixel apart on a 250 px face)
-    iterations: int = 10  # LBFGS iterations (each ~1.3 energy evaluations, a decode and its gradient each)
+    # LBFGS iterations (each ~1.3 energy evaluations, a decode and its gradient each). 10 is an early stop: on
+    # `eval-fit image`'s Cycles renders 40 fit the held-out maps worse (1.16x the zero map's error against 1.03x),
+    # though on this module's own shading of a decoded map 40 recover it 4x better (tests/test_fit_shading.py).
+    iterations: int = 10
     max_pairs: int = 60000  # adjacent pairs kept (a random subset past this)
     effective_pairs: float = 20000.0  # n_eff: what the pairs weigh against the latent prior (set on a case
     # rendered by this module's own shading: 2000 halved the zero map's error, 20000 quartered it)
