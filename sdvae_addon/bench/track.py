@@ -1,5 +1,6 @@
 """`bench track`: video tracking on the real clip (frames 90-149 of Tears of Steel, a face throughout), seconds per
-frame by stage (medians over the frames) against the paper's 0.62 s per frame after the identity fit. The
+frame by stage (medians over the frames) against the paper's 0.62 s per frame after the identity fit, and the
+once-a-clip identity and detail (eq. 15 on the keyframes) fits. The
 per-frame medians come from one pass (`--repeat` runs the frame stages again on the same landmarks)."""
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ def run(repeat: int = 1) -> dict:
         **{f"{k}_s_per_frame": round(v, 4) for k, v in per.items()},
         "s_per_frame_after_identity": round(after, 4), "target_s_per_frame": TARGET_S_PER_FRAME,
         "within_target": after <= TARGET_S_PER_FRAME, "identity_fit_s": round(first["time_s"]["identity_fit"], 2),
+        "detail_fit_s": round(first["time_s"].get("detail_fit", 0.0), 2),  # once a clip, like the identity fit
         "keyframes": first["keyframes"], "landmark_rmse_px_median": round(first["landmark_rmse_px"]["median"], 3),
         "cpu_count": os.cpu_count(),
     }  # fmt: skip
