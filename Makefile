@@ -22,7 +22,7 @@ PY45 := $(VENV45)/bin/python
 STAMP45 := $(VENV45)/.installed
 BLENDER_TESTS := $(wildcard tests/test_blender_*.py) tests/test_extension_package.py
 
-.PHONY: venv venv45 build test test-blender45 demo facemodel corpus default-checkpoint edit-head clean lint bench-farm
+.PHONY: venv venv45 build test test-blender45 demo facemodel corpus default-checkpoint edit-head age-estimator clean lint bench-farm
 
 venv: $(STAMP)
 
@@ -42,7 +42,7 @@ venv45: $(STAMP45)
 
 build: $(ZIP)
 
-$(ZIP): $(STAMP) $(SRC) $(wildcard sdvae_addon/checkpoints/*.safetensors)
+$(ZIP): $(STAMP) $(SRC) $(wildcard sdvae_addon/checkpoints/*)
 	$(PY) tools/build_extension.py --output-dir dist
 
 test: $(ZIP)
@@ -75,6 +75,10 @@ default-checkpoint: $(STAMP)
 edit-head: $(STAMP)
 	$(PY) -m sdvae_addon edit-head --data $(CORPUS) --identities 600 --workers 2 \
 		--out sdvae_addon/checkpoints/default.edit.safetensors
+
+# The age estimator fit-scan holds the detail fit's age at when no age is given (fit/age_estimate.py): a minute.
+age-estimator: $(STAMP)
+	$(PY) -m sdvae_addon age-estimator --data $(CORPUS) --out sdvae_addon/checkpoints/default.age.json
 
 lint: $(STAMP)
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .

@@ -150,7 +150,7 @@ def create_fitted_face(context, model, fit, scan_ob, *, checkpoint: str = "defau
         live.set_identity_code(ob, np.asarray(fit.z_id, np.float32))
         source = scan_detail_map(fit) if detail == "SCAN" else np.asarray(fit.fitted_map_mm, np.float32)
         # the scan's own detail carries its scanner noise: edits take it out (Denoise Source; measured in
-        # `eval-fit scan`: edits 0.0414 mm denoised, 0.0447 not, against 0.0430 leaving the map unchanged)
+        # `eval-fit scan`: edits 0.0407 mm denoised, 0.0434 not, against 0.0431 leaving the map unchanged)
         live.set_edit_source(ob, source, np.asarray(fit.expression, np.float32), float(fit.age_years),
                              denoise=detail == "SCAN")  # fmt: skip
         face_object.write_map(props.image, source)

@@ -35,9 +35,11 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
     units: EnumProperty(name="Units", items=_UNITS, default="auto")
     checkpoint: StringProperty(name="Checkpoint", default="default", description="SDVAE checkpoint name or path")
     iterations: IntProperty(name="Iterations", default=0, min=0, description="LBFGS iterations per stage (0: default)")
-    age_years: FloatProperty(name="Age", default=0.0, min=0.0, max=100.0,
-                             description="The person's age when known, kept by the detail fit (0: fitted; fitted "
-                                         "ages are unreliable with the shipped checkpoint)")  # fmt: skip
+    age_years: FloatProperty(
+        name="Age", default=0.0, min=0.0, max=100.0,
+        description="The person's age when known, kept by the detail fit (0: estimated from the scan's detail, or "
+        "fitted where the scan is unlike the corpus)",
+    )  # fmt: skip
     subdivision_level: IntProperty(name="Subdivision", default=1, min=0, max=4)
     detail: EnumProperty(
         name="Detail",

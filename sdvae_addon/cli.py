@@ -160,6 +160,26 @@ def _corpus(name: str):
     return run
 
 
+def _age_estimator(args) -> int:
+    from pathlib import Path
+
+    from .cli_util import progress_bar
+    from .corpus.store import Corpus
+    from .errors import InputFileError
+    from .fit.age_estimate import fit_on_corpus
+
+    if not (Path(args.data) / "manifest.json").is_file():
+        raise InputFileError(f"{args.data} is not a stored corpus (no manifest.json): run `make corpus` first")
+    bar = progress_bar("age estimator", "map")
+    est = fit_on_corpus(Corpus(args.data), every=args.every, progress=bar)
+    path = est.save(args.out)
+    m = est.meta
+    guess = m["test_mae_mean_guess_years"]
+    print(f"wrote {path}: test MAE {m['test_mae_years']:.1f} years on {m['test_maps']} TEST maps (always guessing "
+          f"the training mean: {guess:.1f}), correlation {m['test_correlation']:.2f}")  # fmt: skip
+    return 0
+
+
 def _model(name: str):
     """A command in model/commands.py (imports torch when it runs)."""
 
@@ -513,6 +533,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--maps", metavar="NPY", help="captured identities generated before (`scripts/model_bounds.py generate`)"
     )
     p.set_defaults(func=_model("cmd_edit_head"))
+
+    p = sub.add_parser(
+        "age-estimator",
+        help="fit the age estimator fit-scan uses when no age is given",
+        description="Fit the age-from-detail estimator (sdvae_addon/fit/age_estimate.py: per region and band, the "
+        "log energy of the measured detail; ridge regression) on a stored corpus' TRAIN maps and score it on its "
+        "TEST identities. Write it beside a checkpoint as NAME.age.json (e.g. "
+        "sdvae_addon/checkpoints/default.age.json): fit-scan and Fit to Scan then hold the detail fit's age at the "
+        "estimate. About a minute.",
+    )
+    p.add_argument("--data", required=True, help="the stored corpus (`make corpus`)")
+    p.add_argument("--out", required=True, metavar="FILE", help="the estimator to write (.age.json)")
+    p.add_argument("--every", type=_whole(1), default=3, metavar="K", help="use every K-th map (default 3)")
+    p.set_defaults(func=_age_estimator)
 
     p = sub.add_parser(
         "bench",

@@ -246,6 +246,10 @@ def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthe
     assert d["with_extracted_map"]["median"] < 0.8 * d["before_details"]["median"]
     assert d["after_details"]["median"] < 1.2 * d["before_details"]["median"]
     assert 0.7 < fit.report["coverage"] < 1.0
+    # this scan is Subdivision 1 (coarser than the map's texels): its extracted detail is unlike the corpus' maps
+    # (measured: feature distance 4.7, trusted up to 3.5), so the estimate (38 years for 22) is not used
+    assert fit.report["age_source"] == "fitted" and fit.report["age_estimate"]["feature_distance"] > 3.5
+    assert any("give the age" in w for w in fit.warnings)
     assert (fit.mask & ndimage.binary_erosion(syn.missing, iterations=4)).sum() < 0.01 * syn.missing.sum()
     assert stages[-1][1] == pytest.approx(1.0) and [f for _, f in stages] == sorted(f for _, f in stages)
     paths = write_fit(fit, tmp_path / "out")
@@ -324,6 +328,9 @@ def test_lee_perry_smith_end_to_end(ict_model, detail_model):
     assert d["after_details"]["median"] < d["before_details"]["median"]
     for q in ("median", "p90"):  # the scan's own detail, extracted, brings the surface closer still
         assert d["with_extracted_map"][q] < 0.97 * d["before_details"][q]
+    # a coarse, noisy real mesh: its detail is unlike the corpus' (measured: distance 6.6), so no age is read off it
+    assert r["age_source"] == "fitted" and r["age_estimate"]["feature_distance"] > 5.0
+    assert any("give the age" in w for w in fit.warnings)
 
 
 @pytest.mark.skipif(not LPS.exists(), reason="../shared/assets/scans/LeePerrySmith not available")

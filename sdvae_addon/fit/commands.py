@@ -167,8 +167,8 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--checkpoint", default="default", help="detail model: a shipped name, .safetensors or run folder")
     p.add_argument("--iterations", type=whole(1), metavar="N", help="LBFGS iterations per stage (default: built in)")
     p.add_argument("--age", type=_age, metavar="YEARS",
-                   help="the person's age, when known: the detail fit keeps it instead of fitting it (age edits then "
-                   "start from the right age; fitted ages are unreliable with the shipped checkpoint)")  # fmt: skip
+                   help="the person's age, when known: the detail fit keeps it (default: estimated from the scan's "
+                   "detail, fit/age_estimate.py; fitted where the scan's detail is unlike the corpus')")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report (with --folder: the summary) as JSON")
     b = p.add_argument_group(
         "batch fit (--folder)",

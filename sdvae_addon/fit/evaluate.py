@@ -137,6 +137,8 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
             "scan_vertices": int(len(syn.scan.vertices)),
             "age_years": syn.age_years,
             "fitted_age_years": fit.age_years,
+            "age_source": fit.report["age_source"],
+            "age_estimate": fit.report["age_estimate"],
             "rotation_error_deg": float(np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))),
             "scale_error": float(fit.similarity.scale / syn.similarity.scale - 1),
             "surface_rms_mm": float(np.sqrt(((true_v - fit_v) ** 2).sum(1).mean()) * 10 / syn.similarity.scale),

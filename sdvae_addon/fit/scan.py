@@ -53,6 +53,7 @@ class FitConfig:
     output_levels: int = 2  # subdivision of the detailed mesh (Blender's Subdivision 2 in the demo)
     max_points: int = MAX_POINTS
     distance_points: int = 50_000  # scan points for the scan-to-surface distances
+    estimate_age: bool = True  # no age given: estimate it from the extracted detail (`age_estimate.py`) and hold it
 
     def with_iterations(self, n: int | None) -> FitConfig:
         """`--iterations N`: N LBFGS iterations per stage (large-scale inner loop and detail fit)."""
@@ -150,8 +151,9 @@ def fit_scan(
         iterations: LBFGS iterations per stage (None: the defaults of FitConfig).
         units: "auto" (the scan's declared unit, else guessed from the face's size), "mm", "cm", "m", or "face"
             (a scan without a real unit: the face model's size sets the scale).
-        age_years: the person's age when known: the detail fit holds it there (None: fitted with the rest; a weak
-            detail model fits ages poorly, see the README).
+        age_years: the person's age when known: the detail fit holds it there (None: estimated from the first
+            extraction by the age estimator beside the checkpoint, `age_estimate.py`, and held; fitted with the rest
+            where there is none or the scan's detail is unlike the corpus').
         progress: progress(stage, fraction of the whole fit); cancel: returns True to abort (FitCancelled).
     Raises FitError (no landmarks, a face that cannot be found), UnitsError, FitCancelled, InputFileError.
     """
@@ -188,6 +190,12 @@ def fit_scan(
     sampler = texel_sampler(model, size, cfg.extract_levels)
     lm_model = init.inverse_apply(np.nan_to_num(lm))
     shape_cfg = dataclasses.replace(cfg.shape, free_scale=not units_info.metric)
+    age_source = "given" if cfg.detail.age_years is not None else "fitted"
+    estimator = age_estimate = None
+    if age_source == "fitted" and cfg.estimate_age:
+        from .age_estimate import load_beside
+
+        estimator = load_beside(dm.source)  # None: a checkpoint without one fits the age with the rest
     shape = detail = extraction = None
     for r in range(cfg.rounds):
         scfg = (
@@ -216,6 +224,21 @@ def fit_scan(
                 "no part of the scan lies on the fitted face (0 valid texels): the landmarks do not match the scan "
                 "or the scan holds no face; check the landmarks file"
             )
+        if r == 0 and estimator is not None:  # the detail fit's own age is unreliable: held at the estimate
+            from .age_estimate import UNLIKE_RMS_Z
+
+            estimate, unlike = estimator.estimate(extraction.map_mm, extraction.mask)
+            age_estimate = {"years": estimate, "feature_distance": unlike, "trusted_up_to": UNLIKE_RMS_Z}
+            if unlike <= UNLIKE_RMS_Z:
+                cfg = dataclasses.replace(cfg, detail=dataclasses.replace(cfg.detail, age_years=estimate))
+                age_source = "estimated from the scan's detail"
+            else:
+                warnings.append(
+                    f"the scan's detail is unlike the training corpus' (feature distance {unlike:.1f}; the corpus' "
+                    f"own maps stay below 2.2, trusted up to {UNLIKE_RMS_Z:g}: a noisy or coarse scan), so its age "
+                    "cannot be read from it; the detail fit's age is used, which is unreliable: give the age "
+                    "(--age, Fit to Scan's Age)"
+                )
         detail = clock.stage(f"detail {r + 1}/{cfg.rounds}", fit_sdvae, dm, extraction.map_mm, extraction.mask,
                              shape.expression, cfg.detail, start=detail)  # fmt: skip
     fitted_map = (detail.map_mm * face_mask).astype(np.float32)
@@ -239,7 +262,8 @@ def fit_scan(
         "rejected_texels": extraction.rejected,
         "detail_rmse_valid_mm": detail.stats["rmse_valid_mm"],
         "age_years": detail.age_years,
-        "age_given": cfg.detail.age_years is not None,
+        "age_source": age_source,
+        "age_estimate": age_estimate,
         "scan_to_surface_mm": dist,
         "time_s": {k: round(v, 3) for k, v in clock.times.items()},
         "warnings": warnings,
