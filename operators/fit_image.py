@@ -8,7 +8,7 @@ import bpy
 from bpy.props import FloatProperty, IntProperty, StringProperty
 
 from ..sdvae_addon.errors import SdvaeError
-from .fit_scan import SDVAE_OT_fit_scan
+from .worker_job import WorkerJobMixin
 
 
 def object_mode_poll(cls, context) -> bool:
@@ -19,7 +19,7 @@ def object_mode_poll(cls, context) -> bool:
     return True
 
 
-class SDVAE_OT_fit_image(bpy.types.Operator):
+class SDVAE_OT_fit_image(WorkerJobMixin, bpy.types.Operator):
     bl_idname = "sdvae.fit_image"
     bl_label = "Fit to Photo"
     bl_description = (
@@ -44,56 +44,10 @@ class SDVAE_OT_fit_image(bpy.types.Operator):
     def poll(cls, context):
         return object_mode_poll(cls, context)
 
-    def invoke(self, context, event):  # from the panel: the fit runs while Blender stays responsive; Esc cancels
-        from ..bridge.scan_fit import FitJob
+    _start_text = "Fitting the photo: starting (Esc cancels)"
 
-        if not self.filepath and not self.image_name:
-            context.window_manager.fileselect_add(self)
-            return {"RUNNING_MODAL"}
-        try:
-            run = self._prepare(context)
-        except SdvaeError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
-        if not callable(run):  # a params.json: nothing to wait for
-            return self._finish(context, *run)
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        self._job = FitJob(run).start()
-        self._timer = wm.event_timer_add(0.2, window=context.window)
-        wm.modal_handler_add(self)
-        self._status(context, "Fitting the photo: starting (Esc cancels)")
-        return {"RUNNING_MODAL"}
-
-    # Fit to Scan's modal loop (timer, progress, Esc) drives this job too
-    modal = SDVAE_OT_fit_scan.modal
-    _stop = SDVAE_OT_fit_scan._stop
-    _status = SDVAE_OT_fit_scan._status
-
-    def execute(self, context):  # blocking: scripts, background mode, redo
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        try:
-            run = self._prepare(context)
-            result = run(progress=lambda stage, f: wm.progress_update(int(100 * f))) if callable(run) else run
-            return self._finish(context, *result)
-        except SdvaeError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
-        finally:
-            wm.progress_end()
-
-    def finish_job(self, context, job) -> set[str]:
-        """The worker's outcome: a face, or nothing added and the reason reported (cancelled: a warning)."""
-        from ..bridge.scan_fit import report_job_failure
-
-        if report_job_failure(self, job):
-            return {"CANCELLED"}
-        try:
-            return self._finish(context, *job.result)
-        except SdvaeError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+    def _wants_file(self, context) -> bool:
+        return not self.filepath and not self.image_name
 
     def _finish(self, context, params, image, photo, warnings, summary) -> set[str]:
         """Main thread: the face posed as fitted and its camera, with the photo (an image datablock, else loaded

@@ -7,12 +7,11 @@ from __future__ import annotations
 import bpy
 from bpy.props import IntProperty, StringProperty
 
-from ..sdvae_addon.errors import SdvaeError
 from .fit_image import object_mode_poll
-from .fit_scan import SDVAE_OT_fit_scan
+from .worker_job import WorkerJobMixin
 
 
-class SDVAE_OT_track_video(bpy.types.Operator):
+class SDVAE_OT_track_video(WorkerJobMixin, bpy.types.Operator):
     bl_idname = "sdvae.track_video"
     bl_label = "Track Video"
     bl_description = (
@@ -37,57 +36,13 @@ class SDVAE_OT_track_video(bpy.types.Operator):
     def poll(cls, context):
         return object_mode_poll(cls, context)
 
-    def invoke(self, context, event):  # from the panel: a video is tracked while Blender stays responsive (Esc)
-        from ..bridge.scan_fit import FitJob
+    _start_text = "Tracking: starting (Esc cancels)"
 
-        if not self.filepath:
-            self.start_frame = context.scene.frame_start
-            context.window_manager.fileselect_add(self)
-            return {"RUNNING_MODAL"}
-        try:
-            run = self._prepare(context)
-        except SdvaeError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
-        if not callable(run):  # a params.json: nothing to wait for
-            return self._finish(context, *run)
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        self._job = FitJob(run).start()
-        self._timer = wm.event_timer_add(0.2, window=context.window)
-        wm.modal_handler_add(self)
-        self._status(context, "Tracking: starting (Esc cancels)")
-        return {"RUNNING_MODAL"}
-
-    # Fit to Scan's modal loop (timer, progress, Esc) drives this job too
-    modal = SDVAE_OT_fit_scan.modal
-    _stop = SDVAE_OT_fit_scan._stop
-    _status = SDVAE_OT_fit_scan._status
-
-    def execute(self, context):  # blocking: scripts, background mode, redo
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        try:
-            run = self._prepare(context)
-            result = run(progress=lambda stage, f: wm.progress_update(int(100 * f))) if callable(run) else run
-            return self._finish(context, *result)
-        except SdvaeError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
-        finally:
-            wm.progress_end()
-
-    def finish_job(self, context, job) -> set[str]:
-        """The worker's outcome: a face, or nothing added and the reason reported (cancelled: a warning)."""
-        from ..bridge.scan_fit import report_job_failure
-
-        if report_job_failure(self, job):
-            return {"CANCELLED"}
-        try:
-            return self._finish(context, *job.result)
-        except SdvaeError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+    def _wants_file(self, context) -> bool:  # from the panel: a video is tracked while Blender stays responsive
+        if self.filepath:
+            return False
+        self.start_frame = context.scene.frame_start
+        return True
 
     def _finish(self, context, track, video, summary) -> set[str]:
         """Main thread: the keyframed face and its camera from a track's params."""
