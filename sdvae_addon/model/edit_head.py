@@ -145,7 +145,8 @@ class EditHead:
     ) -> np.ndarray:
         """(B, H, W) or (H, W) maps at source codes (B, E) and ages (B,) → the head's change to target codes (B, E):
         each preset's structural change (its change less the neutral one's) mixed by α(target) − α(source) per
-        block, interpolated, applied to the maps' features; zero at the source state. `denoise`: also remove what
+        block, interpolated, applied to the features of the map taken back to its neutral (the return part, when
+        the head has one and the source is not neutral); zero at the source state. `denoise`: also remove what
         the head reads as capture noise (the neutral preset's change), at every state, the source's included:
         for maps from scans and fits, not for clean maps."""
         x = np.asarray(maps_mm, np.float32)
