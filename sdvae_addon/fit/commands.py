@@ -140,12 +140,6 @@ def _printer():
     return show
 
 
-def _age(text: str) -> float:
-    from .image_commands import _age as parse_age
-
-    return parse_age(text)
-
-
 def add_parsers(sub, whole) -> None:
     """Register fit-scan and eval-fit on the CLI's subparsers (`whole` is cli._whole)."""
 
@@ -166,6 +160,8 @@ def add_parsers(sub, whole) -> None:
                    "unit, scaled by the face model)")  # fmt: skip
     p.add_argument("--checkpoint", default="default", help="detail model: a shipped name, .safetensors or run folder")
     p.add_argument("--iterations", type=whole(1), metavar="N", help="LBFGS iterations per stage (default: built in)")
+    from .image_commands import _age  # the CLI's one age rule
+
     p.add_argument("--age", type=_age, metavar="YEARS",
                    help="the person's age, when known: the detail fit keeps it (default: estimated from the scan's "
                    "detail, fit/age_estimate.py; fitted where the scan's detail is unlike the corpus')")  # fmt: skip

@@ -370,12 +370,12 @@ def fit_edit_head(
     age_weights = ages.solve(ridge)[0] if ages is not None and ages.identities >= 2 else None
     weights = acc.solve(ridge)
     return_weights = None
-    if back and back[(neutral + 1) % len(table)].identities >= 2:
+    meta["return_identities"] = back[(neutral + 1) % len(table)].identities if back else 0
+    if meta["return_identities"] >= 2:
         return_weights = np.zeros_like(weights)
         for p, a in enumerate(back):
             if p != neutral:
                 return_weights[p] = a.solve(ridge)[0]
-    meta["return_identities"] = back[(neutral + 1) % len(table)].identities if back else 0
     return EditHead(
         weights, table, names, tuple(code_names), block, radius, meta, int(neutral), age_weights, return_weights
     )
