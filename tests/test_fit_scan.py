@@ -217,6 +217,68 @@ def test_extraction_recovers_the_map_and_masks_the_hole(ict_model, generator, sy
     assert ex.coverage > 0.7
 
 
+def test_sub_texel_rays_average_the_scans_noise(ict_model, generator):
+    """2 × 2 rays a texel on a dense noisy scan: closer to the true map than one ray, and the same map shape."""
+    from sdvae_addon.fit.extract import ScanGeometry, extract_detail, texel_sampler
+    from sdvae_addon.fit.synthetic import make_synthetic_scan
+
+    syn = make_synthetic_scan(ict_model, generator, seed=7, levels=2, hole=None, units="mm", noise_mm=0.04)
+    geom = ScanGeometry.build(syn.scan.vertices, syn.scan.faces)
+    face = generator.anatomy.face_mask
+    one, four = (
+        extract_detail(texel_sampler(ict_model, 256 * ss, 1), syn.base_cm, syn.similarity, 1.0, geom, face)
+        for ss in (1, 2)
+    )
+    assert four.map_mm.shape == (256, 256)
+    both = one.mask & four.mask & (face > 0.5)
+    assert both.sum() > 0.95 * one.mask.sum()
+    err1, err4 = (np.sqrt(np.mean((e.map_mm - syn.map_mm)[both] ** 2)) for e in (one, four))
+    assert err4 < 0.95 * err1  # measured 0.0330 against 0.0362 mm (noise 0.04 mm a vertex)
+
+
+def test_dense_refinement_recovers_the_shape_from_the_rays(ict_model, generator, synthetic):
+    """A large-scale fit 1.2 mm off (coefficients, rotation, translation) is brought back by the rays alone, and
+    its extracted detail with it (measured: 1.20 → 0.028 mm; map error 0.187 → 0.0200 mm, the true shape's 0.0194)."""
+    from sdvae_addon.fit.align import Similarity
+    from sdvae_addon.fit.extract import ScanGeometry, extract_detail, texel_sampler
+    from sdvae_addon.fit.refine import refine_from_rays
+    from sdvae_addon.fit.shape import limit_vertices
+    from scipy.spatial.transform import Rotation
+
+    syn = synthetic
+    rng = np.random.default_rng(3)
+    ident = syn.identity + rng.normal(0, 0.08, syn.identity.shape)
+    expr = np.clip(syn.expression + rng.normal(0, 0.04, syn.expression.shape), 0, 1)
+    s = syn.similarity
+    off = Similarity(s.scale, s.rotation @ Rotation.from_rotvec([0.004, -0.003, 0.002]).as_matrix(),
+                     s.translation + [0.2, -0.15, 0.1])  # fmt: skip
+    geom = ScanGeometry.build(syn.scan.vertices, syn.scan.faces)
+    face = generator.anatomy.face_mask
+    sampler = texel_sampler(ict_model, 256, 1)
+    true_v = s.apply(limit_vertices(ict_model, syn.identity, syn.expression))
+
+    def surface_mm(i, e, sim):
+        return float(np.sqrt(((true_v - sim.apply(limit_vertices(ict_model, i, e))) ** 2).sum(1).mean()))
+
+    visible = (face > 0.5) & ~syn.missing
+
+    def map_err(ex):
+        m = ex.mask & visible
+        return float(np.sqrt(np.mean((ex.map_mm - syn.map_mm)[m] ** 2)))
+
+    verts = np.asarray(ict_model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
+    before = extract_detail(sampler, verts, off, 1.0, geom, face)
+    exact = extract_detail(sampler, syn.base_cm, s, 1.0, geom, face)
+    ref = refine_from_rays(ict_model, sampler, ident, expr, off, geom, 1.0, face)
+    assert surface_mm(ident, expr, off) > 1.0
+    assert surface_mm(ref.identity, ref.expression, ref.similarity) < 0.1 * surface_mm(ident, expr, off)
+    assert ((ref.expression >= 0) & (ref.expression <= 1)).all()
+    assert ref.similarity.scale == s.scale  # a metric scan keeps its scale
+    assert map_err(before) > 5 * map_err(exact)
+    assert map_err(ref.extraction) < 1.1 * map_err(exact)
+    assert ref.stats["offset_rms_mm"][-1] < ref.stats["offset_rms_mm"][0]
+
+
 def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthetic):
     """A synthetic scan in mm with inverted normals: pose, surface, unit, details and the files written."""
     from scipy import ndimage

@@ -1,8 +1,8 @@
 """Detail extraction: the scan's offset from the fitted surface along its normals, in mm, in the add-on's UV map.
 
-Every texel centre of the face's unit UV tile is located on the subdivided fitted surface (a sparse barycentric
-interpolation of the subdivided vertices, fixed for the topology), a ray is cast from it along the vertex-normal
-direction both ways, and the signed distance to the scan is the raw map. Then, as the corpus: the 8-texel Gaussian
+Every texel of the face's unit UV tile is located on the subdivided fitted surface (a sparse barycentric
+interpolation of the subdivided vertices, fixed for the topology) at ss × ss sub-texel points, a ray is cast from
+each along the vertex-normal direction both ways, and the mean signed distance to the scan is the raw map. Then, as the corpus: the 8-texel Gaussian
 high-pass inside the valid texels, times the face mask. Texels are invalid when the ray misses, hits at a grazing
 angle, hits a back face, lands farther than `far_mm`, or is a spike against its neighbours.
 """
@@ -29,6 +29,8 @@ class ExtractConfig:
     grazing_deg: float = 75.0  # rays meeting the scan flatter than this are unreliable
     spike_mm: float = 0.6  # a texel this far from its neighbours' median is noise or a stray hit
     candidates: int = 16  # scan triangles (or points) tested per ray
+    supersample: int = 2  # rays per texel side: each texel is the mean of ss × ss sub-texel rays (the scan's noise
+    # averages over the texel's footprint: on `eval-fit scan`'s scans 0.0336 → 0.0293 mm with the true shape)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -43,7 +45,7 @@ class TexelSampler:
     bary: np.ndarray  # (P, 3)
 
 
-@functools.lru_cache(maxsize=2)
+@functools.lru_cache(maxsize=4)
 def texel_sampler(model: FaceModel, size: int = 256, levels: int = 1) -> TexelSampler:
     """The sampler of the face's unit-tile polygons (skin vertices only) at a map size (about 1 s; cached)."""
     topo = model.topology
@@ -196,8 +198,13 @@ def extract_detail(
 ) -> Extraction:
     """The detail map of the scan over the fitted face (coarse model vertices in cm, model frame).
 
-    to_scan: the fitted `Similarity` (model cm -> scan units); mm_per_unit: the scan's unit; face_mask (H, W)."""
-    size = sampler.size
+    to_scan: the fitted `Similarity` (model cm -> scan units); mm_per_unit: the scan's unit; face_mask (H, W).
+    `sampler` is for H × ss texels (`texel_sampler(model, H * config.supersample, levels)`): each texel averages
+    its ss × ss sub-texel rays."""
+    size = face_mask.shape[0]
+    ss = sampler.size // size
+    if ss * size != sampler.size:
+        raise ValueError(f"internal error: a {sampler.size}-texel sampler cannot supersample a {size}-texel map")
     p_cm, n = surface_at_texels(sampler, vertices_cm)
     origins = to_scan.apply(p_cm)
     dirs = n @ to_scan.rotation.T
@@ -208,10 +215,15 @@ def extract_detail(
     cos = np.nan_to_num(hits.cos, nan=1.0)
     back = ~miss & (cos < 0)
     grazing = ~miss & ~back & (cos < math.cos(math.radians(config.grazing_deg)))
-    raw = np.full(size * size, np.nan)
+    fine = np.full(sampler.size**2, np.nan)
     good = ~(miss | back | grazing | far)
-    raw[sampler.texels[good]] = t_mm[good]
-    raw = raw.reshape(size, size)
+    fine[sampler.texels[good]] = t_mm[good]
+    # A texel is the mean of its valid sub-texel rays; it needs half of them.
+    fine = fine.reshape(size, ss, size, ss)
+    count = np.isfinite(fine).sum(axis=(1, 3))
+    with np.errstate(invalid="ignore"):
+        raw = np.nansum(fine, axis=(1, 3)) / np.maximum(count, 1)
+    raw[count < max(1, (ss * ss + 1) // 2)] = np.nan
     valid = np.isfinite(raw)
     w = valid.astype(np.float64)
     local = ndimage.gaussian_filter(np.where(valid, raw, 0.0), 1.5) / np.maximum(ndimage.gaussian_filter(w, 1.5), 1e-9)
@@ -222,8 +234,9 @@ def extract_detail(
     filled = np.where(mask, raw, 0.0).astype(np.float32)
     hp = highpass(filled, mask.astype(np.float32)) * face_mask
     face_texels = max(int((face_mask > 0.5).sum()), 1)
-    rejected = {"miss": int(miss.sum()), "far": int((far & ~miss).sum()), "grazing": int(grazing.sum()),
-                "back_face": int(back.sum()),
+    per = ss * ss  # the reasons are counted in texels (sub-texel rays / ss²)
+    rejected = {"miss": int(miss.sum()) // per, "far": int((far & ~miss).sum()) // per,
+                "grazing": int(grazing.sum()) // per, "back_face": int(back.sum()) // per,
                 "spike": int(spike.sum())}  # fmt: skip
     return Extraction(
         np.where(mask, hp, 0.0).astype(np.float32),

@@ -5,8 +5,9 @@
     write_fit(fit, "out/")                              # detailed mesh, maps (EXR, mm), params, report
 
 Stages: landmarks → robust similarity (Umeyama, outliers rejected) and the scan's unit → three rounds of
-[large-scale fit (similarity, identity, expression; LBFGS) → detail extraction (rays from the fitted surface) →
-detail fit (z, expression code, age; LBFGS)] → the detailed surface and its distances to the scan.
+[large-scale fit (similarity, identity, expression; LBFGS) → detail extraction (rays from the fitted surface) and
+dense refinement of the large-scale fit on those rays (`refine.py`) → detail fit (z, expression code, age; LBFGS)]
+→ the detailed surface and its distances to the scan.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from ..errors import FitCancelled, FitError
 from .align import UNITS_PER_CM, Similarity, resolve_units, robust_similarity, umeyama
 from .detail_fit import DetailConfig, fit_sdvae
 from .extract import ExtractConfig, ScanGeometry, extract_detail, texel_sampler
+from .refine import RefineConfig, refine_from_rays
 from .landmark_io import check_landmarks
 from .mesh import (
     MAX_POINTS,
@@ -33,7 +35,7 @@ from .mesh import (
     subsample,
     vertex_normals,  # fmt: skip
 )
-from .shape import FitRegion, ScanTarget, ShapeConfig, area_normals, fit_shape
+from .shape import FitRegion, ScanTarget, ShapeConfig, ShapeFit, area_normals, fit_shape
 
 __all__ = ["Scan", "ScanFit", "FitConfig", "load_scan", "fit_scan", "write_fit"]
 log = logging.getLogger(__name__)
@@ -50,6 +52,7 @@ class FitConfig:
     extract: ExtractConfig = ExtractConfig()
     detail: DetailConfig = DetailConfig()
     extract_levels: int = 1  # subdivision of the surface the rays start from
+    refine: RefineConfig = RefineConfig()  # dense Gauss-Newton steps on the rays' offsets after each ICP fit
     output_levels: int = 2  # subdivision of the detailed mesh (Blender's Subdivision 2 in the demo)
     max_points: int = MAX_POINTS
     distance_points: int = 50_000  # scan points for the scan-to-surface distances
@@ -187,7 +190,8 @@ def fit_scan(
     if flip:
         warnings.append("the scan's normals point inwards: they were flipped")
     geom = ScanGeometry.build(scan.vertices, scan.faces, flip=flip)
-    sampler = texel_sampler(model, size, cfg.extract_levels)
+    sampler = texel_sampler(model, size, cfg.extract_levels)  # one ray a texel: the rounds' steps
+    fine_sampler = texel_sampler(model, size * max(1, cfg.extract.supersample), cfg.extract_levels)  # the last map
     lm_model = init.inverse_apply(np.nan_to_num(lm))
     shape_cfg = dataclasses.replace(cfg.shape, free_scale=not units_info.metric)
     age_source = "given" if cfg.detail.age_years is not None else "fitted"
@@ -216,9 +220,14 @@ def fit_scan(
             delta0=None if shape is None else shape.delta,
             couple_expression=None if detail is None else detail.expression, couple_weight=cfg.couple_weight,
         )  # fmt: skip
-        verts = np.asarray(model.vertices(shape.identity.astype(np.float32), shape.expression.astype(np.float32)))
-        extraction = clock.stage(f"extract {r + 1}/{cfg.rounds}", extract_detail, sampler, verts, shape.similarity,
-                                 units_info.mm_per_unit, geom, face_mask, cfg.extract)  # fmt: skip
+        final = fine_sampler if r == cfg.rounds - 1 else sampler  # sub-texel rays for the map the fit keeps
+        if cfg.refine.iterations > 0:  # the rays' offsets refine the fit densely; the extraction comes with it
+            shape, extraction = clock.stage(f"refine {r + 1}/{cfg.rounds}", _refine, model, sampler, final, shape,
+                                            init, geom, units_info, face_mask, cfg)  # fmt: skip
+        else:
+            verts = np.asarray(model.vertices(shape.identity.astype(np.float32), shape.expression.astype(np.float32)))
+            extraction = clock.stage(f"extract {r + 1}/{cfg.rounds}", extract_detail, final, verts,
+                                     shape.similarity, units_info.mm_per_unit, geom, face_mask, cfg.extract)  # fmt: skip
         if not extraction.mask.any():
             raise FitError(
                 "no part of the scan lies on the fitted face (0 valid texels): the landmarks do not match the scan "
@@ -273,6 +282,23 @@ def fit_scan(
         units_info.mm_per_unit, extraction.map_mm, extraction.mask, fitted_map, report, lm, detail.expression,
         surf["detailed"], surf["topology"], tuple(warnings), scan.name,
     )  # fmt: skip
+
+
+def _refine(model, sampler, final, shape: ShapeFit, init: Similarity, geom, units_info, face_mask, cfg: FitConfig):
+    """The ICP fit refined on the extraction's rays (`refine.py`): (ShapeFit, Extraction by `final`)."""
+    ref = refine_from_rays(
+        model, sampler, shape.identity, shape.expression, shape.similarity, geom, units_info.mm_per_unit, face_mask,
+        cfg.extract, cfg.refine, free_scale=not units_info.metric, final_sampler=final,
+    )  # fmt: skip
+    sim = ref.similarity  # = init ∘ delta
+    delta = Similarity(
+        sim.scale / init.scale,
+        init.rotation.T @ sim.rotation,
+        init.rotation.T @ (sim.translation - init.translation) / init.scale,
+    )
+    stats = dict(shape.stats, refine_offset_rms_mm=ref.stats["offset_rms_mm"],
+                 refine_residual_rms_mm=ref.stats["residual_rms_mm"])  # fmt: skip
+    return ShapeFit(sim, ref.identity, ref.expression, delta, stats), ref.extraction
 
 
 def _landmarks(scan: Scan, landmarks) -> np.ndarray:

@@ -1,0 +1,158 @@
+"""Dense refinement of the large-scale fit from the extraction's own rays.
+
+The landmark + ICP fit (`shape.py`) matches a few thousand sampled points under priors strong enough to keep a
+partial scan sane; what it leaves is smooth misfit of 0.05–0.5 mm, and the 8-texel high-pass lets a part of it
+through into the extracted detail (on `eval-fit scan`'s scans about 0.02 mm of the 0.03 mm extraction error).
+Every texel's ray, though, already measures the scan's offset along the fitted surface's normal: a point-to-plane
+residual at 60,000 places. The face model is linear in its coefficients and the texel points are a fixed sparse
+interpolation of its vertices, so one Gauss-Newton step on those residuals is a linear least-squares problem in the
+identity and expression coefficients and a small rigid (and, for scans without a unit, scale) update:
+
+    r_t ≈ n_t · (Σ_k Δc_k ∂p_t/∂c_k + ω × p_t + τ + σ p_t)
+
+robustly weighted (Huber), with the expression kept in [0, 1] (active set) and a weak ridge on the coefficients.
+The detail itself is high-pass and nearly orthogonal to the model's smooth modes, so it does not bias the step.
+Only texels measured in the first extraction take part (rays that start to hit the scan's cut edges as the
+unobserved side moves would otherwise pull it further).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
+
+from .align import Similarity
+from .extract import Extraction, ExtractConfig, ScanGeometry, TexelSampler, extract_detail, surface_at_texels
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    iterations: int = 2  # Gauss-Newton steps, each followed by a new extraction (two converge on eval-fit scan)
+    prior: float = 1e-7  # ridge per coefficient², in cm² per unit of total weight (the ICP fit uses 2e-6: 20× more)
+    huber: float = 2.0  # residuals beyond this many robust standard deviations are down-weighted
+    reweights: int = 2  # weighted solves per step
+    max_texels: int = 40_000  # texels used per step (a random subset beyond that)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Refinement:
+    identity: np.ndarray  # (I,) float64
+    expression: np.ndarray  # (E,) float64 in [0, 1]
+    similarity: Similarity  # model cm -> scan units
+    extraction: Extraction  # of the refined surface
+    stats: dict  # per step: rms of the measured offsets before the step and of the weighted residual after, mm
+
+
+@functools.lru_cache(maxsize=2)
+def _texel_matrix(sampler: TexelSampler) -> tuple[sp.csr_matrix, np.ndarray]:
+    """(P, U) sparse: the sampler's points from the U coarse vertices that reach them, and those vertices' ids."""
+    s = sampler.subdivision.vertex_matrix.tocsr().astype(np.float64)
+    p = len(sampler.texels)
+    t = sp.csr_matrix((sampler.bary.ravel(), (np.repeat(np.arange(p), 3), sampler.verts.ravel())), shape=(p, s.shape[0]))
+    m = (t @ s).tocsc()
+    used = np.flatnonzero(np.diff(m.indptr))
+    return m[:, used].tocsr(), used
+
+
+def refine_from_rays(
+    model,
+    sampler: TexelSampler,
+    identity,
+    expression,
+    similarity: Similarity,
+    geom: ScanGeometry,
+    mm_per_unit: float,
+    face_mask: np.ndarray,
+    extract_config: ExtractConfig = ExtractConfig(),
+    config: RefineConfig = RefineConfig(),
+    free_scale: bool = False,
+    seed: int = 0,
+    final_sampler: TexelSampler | None = None,
+) -> Refinement:
+    """Refine coefficients and similarity so that the scan's measured offsets along the normals are minimal.
+
+    sampler: for the steps (one ray a texel: `texel_sampler(model, H, levels)`); final_sampler: for the extraction
+    of the refined surface (default `sampler`; a supersampled one averages the scan's noise); face_mask (H, W)."""
+    m, used = _texel_matrix(sampler)
+    basis = np.concatenate([model.identity_basis_cm, model.expression_basis_cm])[:, used]  # (K, U, 3)
+    basis = np.ascontiguousarray(np.moveaxis(basis, 0, 1), dtype=np.float64)  # (U, K, 3)
+    n_id, k = model.identity_basis_cm.shape[0], basis.shape[1]
+    ident = np.asarray(identity, np.float64).copy()
+    expr = np.asarray(expression, np.float64).copy()
+    sim = similarity
+    ss = sampler.size // face_mask.shape[0]
+    rows, cols = np.divmod(sampler.texels, sampler.size)
+    coarse = (rows // ss) * face_mask.shape[1] + cols // ss  # each sub-texel's texel
+    inside = face_mask.ravel()[coarse] > 0
+    rng = np.random.default_rng(seed)
+    stats = {"offset_rms_mm": [], "residual_rms_mm": []}
+    first = None
+    for _ in range(config.iterations):
+        verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
+        extraction = extract_detail(sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config)
+        raw = extraction.raw_mm.ravel()[coarse]  # the texel's mean offset, used at each of its sub-texel points
+        ok = np.isfinite(raw) & inside
+        first = ok if first is None else first
+        ok &= first
+        idx = np.flatnonzero(ok)
+        if len(idx) < 4 * (k + 7):
+            break
+        if len(idx) > config.max_texels:
+            idx = np.sort(rng.choice(idx, config.max_texels, replace=False))
+        p, n = surface_at_texels(sampler, verts)
+        p, n = p[idx], n[idx]
+        f = sim.scale * mm_per_unit  # mm per model cm
+        r = raw[idx] / f  # cm along the normal
+        rows_m = m[idx]
+        jc = sum((rows_m @ basis[..., d]) * n[:, d : d + 1] for d in range(3))  # (N, K): n · d p_t / d c_k
+        rigid = [np.cross(p, n), n] + ([(p * n).sum(1, keepdims=True)] if free_scale else [])
+        jac = np.concatenate([jc, *rigid], axis=1)
+        c0 = np.concatenate([ident, expr])
+        w = np.ones(len(r))
+        x = np.zeros(jac.shape[1])
+        for _ in range(config.reweights):
+            a = jac.T @ (jac * w[:, None])
+            b = jac.T @ (w * r)
+            reg = np.zeros(jac.shape[1])
+            reg[:k] = config.prior * w.sum()
+            a[np.diag_indices_from(a)] += reg
+            b[:k] -= reg[:k] * c0
+            x = _solve_boxed(a, b, expr, n_id, k)
+            res = r - jac @ x
+            scale = 1.4826 * np.median(np.abs(res)) + 1e-12
+            w = np.minimum(1.0, config.huber * scale / np.maximum(np.abs(res), 1e-12))
+        stats["offset_rms_mm"].append(float(np.sqrt(np.mean(r**2)) * f))
+        stats["residual_rms_mm"].append(float(np.sqrt(np.mean(w * res**2)) * f))
+        ident = ident + x[:n_id]
+        expr = np.clip(expr + x[n_id:k], 0.0, 1.0)
+        omega, tau = x[k : k + 3], x[k + 3 : k + 6]
+        sigma = x[k + 6] if free_scale else 0.0
+        # p -> (1 + σ)(p + ω × p) + τ in the model frame, then the old similarity.
+        sim = Similarity(
+            sim.scale * (1.0 + sigma),
+            sim.rotation @ Rotation.from_rotvec(omega).as_matrix(),
+            sim.translation + sim.scale * sim.rotation @ tau,
+        )
+    verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
+    extraction = extract_detail(final_sampler or sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config)
+    return Refinement(ident, expr, sim, extraction, stats)
+
+
+def _solve_boxed(a: np.ndarray, b: np.ndarray, expr: np.ndarray, n_id: int, k: int) -> np.ndarray:
+    """a x = b with expr + x[n_id:k] kept in [0, 1]: coefficients that leave the box are fixed at it (active set)."""
+    x = np.zeros(len(b))
+    fixed = np.zeros(len(b), bool)
+    for _ in range(10):
+        free = ~fixed
+        x[free] = np.linalg.solve(a[np.ix_(free, free)], b[free] - a[np.ix_(free, fixed)] @ x[fixed])
+        e = expr + x[n_id:k]
+        out = ((e < 0.0) | (e > 1.0)) & ~fixed[n_id:k]
+        if not out.any():
+            break
+        x[n_id:k] = np.where(fixed[n_id:k] | out, np.clip(e, 0.0, 1.0) - expr, x[n_id:k])
+        fixed[n_id:k] |= out
+    return x
