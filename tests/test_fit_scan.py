@@ -239,11 +239,12 @@ def test_sub_texel_rays_average_the_scans_noise(ict_model, generator):
 def test_dense_refinement_recovers_the_shape_from_the_rays(ict_model, generator, synthetic):
     """A large-scale fit 1.2 mm off (coefficients, rotation, translation) is brought back by the rays alone, and
     its extracted detail with it (measured: 1.20 → 0.028 mm; map error 0.187 → 0.0200 mm, the true shape's 0.0194)."""
+    from scipy.spatial.transform import Rotation
+
     from sdvae_addon.fit.align import Similarity
     from sdvae_addon.fit.extract import ScanGeometry, extract_detail, texel_sampler
     from sdvae_addon.fit.refine import refine_from_rays
     from sdvae_addon.fit.shape import limit_vertices
-    from scipy.spatial.transform import Rotation
 
     syn = synthetic
     rng = np.random.default_rng(3)

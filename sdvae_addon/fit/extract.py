@@ -2,9 +2,10 @@
 
 Every texel of the face's unit UV tile is located on the subdivided fitted surface (a sparse barycentric
 interpolation of the subdivided vertices, fixed for the topology) at ss × ss sub-texel points, a ray is cast from
-each along the vertex-normal direction both ways, and the mean signed distance to the scan is the raw map. Then, as the corpus: the 8-texel Gaussian
-high-pass inside the valid texels, times the face mask. Texels are invalid when the ray misses, hits at a grazing
-angle, hits a back face, lands farther than `far_mm`, or is a spike against its neighbours.
+each along the vertex-normal direction both ways, and the mean signed distance to the scan is the raw map. Then,
+as the corpus: the 8-texel Gaussian high-pass inside the valid texels, times the face mask. A sub-texel ray is
+invalid when it misses, hits at a grazing angle, hits a back face or lands farther than `far_mm`; a texel, when
+fewer than half its rays are valid or it is a spike against its neighbours.
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
 from .align import Similarity
-from .extract import Extraction, ExtractConfig, ScanGeometry, TexelSampler, extract_detail, surface_at_texels
+from .extract import ExtractConfig, Extraction, ScanGeometry, TexelSampler, extract_detail, surface_at_texels
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +52,8 @@ def _texel_matrix(sampler: TexelSampler) -> tuple[sp.csr_matrix, np.ndarray]:
     """(P, U) sparse: the sampler's points from the U coarse vertices that reach them, and those vertices' ids."""
     s = sampler.subdivision.vertex_matrix.tocsr().astype(np.float64)
     p = len(sampler.texels)
-    t = sp.csr_matrix((sampler.bary.ravel(), (np.repeat(np.arange(p), 3), sampler.verts.ravel())), shape=(p, s.shape[0]))
+    rows = np.repeat(np.arange(p), 3)
+    t = sp.csr_matrix((sampler.bary.ravel(), (rows, sampler.verts.ravel())), shape=(p, s.shape[0]))
     m = (t @ s).tocsc()
     used = np.flatnonzero(np.diff(m.indptr))
     return m[:, used].tocsr(), used

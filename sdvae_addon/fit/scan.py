@@ -23,7 +23,6 @@ from ..errors import FitCancelled, FitError
 from .align import UNITS_PER_CM, Similarity, resolve_units, robust_similarity, umeyama
 from .detail_fit import DetailConfig, fit_sdvae
 from .extract import ExtractConfig, ScanGeometry, extract_detail, texel_sampler
-from .refine import RefineConfig, refine_from_rays
 from .landmark_io import check_landmarks
 from .mesh import (
     MAX_POINTS,
@@ -35,6 +34,7 @@ from .mesh import (
     subsample,
     vertex_normals,  # fmt: skip
 )
+from .refine import RefineConfig, refine_from_rays
 from .shape import FitRegion, ScanTarget, ShapeConfig, ShapeFit, area_normals, fit_shape
 
 __all__ = ["Scan", "ScanFit", "FitConfig", "load_scan", "fit_scan", "write_fit"]
@@ -226,8 +226,8 @@ def fit_scan(
                                             init, geom, units_info, face_mask, cfg)  # fmt: skip
         else:
             verts = np.asarray(model.vertices(shape.identity.astype(np.float32), shape.expression.astype(np.float32)))
-            extraction = clock.stage(f"extract {r + 1}/{cfg.rounds}", extract_detail, final, verts,
-                                     shape.similarity, units_info.mm_per_unit, geom, face_mask, cfg.extract)  # fmt: skip
+            extraction = clock.stage(f"extract {r + 1}/{cfg.rounds}", extract_detail, final, verts, shape.similarity,
+                                     units_info.mm_per_unit, geom, face_mask, cfg.extract)  # fmt: skip
         if not extraction.mask.any():
             raise FitError(
                 "no part of the scan lies on the fitted face (0 valid texels): the landmarks do not match the scan "
