@@ -126,8 +126,8 @@ def create_fitted_face(context, model, fit, scan_ob, *, checkpoint: str = "defau
 
     detail: "FITTED" (the detail model's map, complete where the scan has holes) or "SCAN" (the scan's extracted
     detail where it was measured, the fitted map elsewhere); either is kept as the face's source map, so age and
-    expression edits start from it (Residual). The face shows the fitted map exactly at the fitted state; the
-    scan's detail with its scanner noise taken out (Denoise Source on; off shows it exactly).
+    expression edits start from it (Residual). The face shows either map exactly at the fitted state (Denoise
+    Source, off, lets the edit head take out what it reads as capture noise).
     """
     name = name or f"{scan_ob.name} SDVAE"
     size = int(np.shape(fit.fitted_map_mm)[0])
@@ -149,10 +149,11 @@ def create_fitted_face(context, model, fit, scan_ob, *, checkpoint: str = "defau
         props.age_years = float(fit.age_years)
         live.set_identity_code(ob, np.asarray(fit.z_id, np.float32))
         source = scan_detail_map(fit) if detail == "SCAN" else np.asarray(fit.fitted_map_mm, np.float32)
-        # the scan's own detail carries its scanner noise: edits take it out (Denoise Source; measured in
-        # `eval-fit scan`: edits 0.0407 mm denoised, 0.0434 not, against 0.0431 leaving the map unchanged)
+        # the scan's detail is shown as measured (Denoise Source off): since the extraction averages sub-texel rays
+        # on a densely refined surface, the edit head's denoising costs more than it takes out (`eval-fit scan`:
+        # visible 0.0277 mm denoised against 0.0265 as measured; edits 0.0391 against 0.0388)
         live.set_edit_source(ob, source, np.asarray(fit.expression, np.float32), float(fit.age_years),
-                             denoise=detail == "SCAN")  # fmt: skip
+                             denoise=False)  # fmt: skip
         face_object.write_map(props.image, source)
         props.live = True
         live.refresh(ob, force=True)

@@ -188,19 +188,19 @@ def test_scan_detail_option_keeps_measured_detail(scene_with_scan, fake_core, ad
     path = _landmarks_file(tmp_path, ob, ict_model)
     assert bpy.ops.sdvae.fit_scan(landmarks_file=str(path), detail="SCAN") == {"FINISHED"}
     face = bpy.context.active_object
-    # the scan's detail is its source map, its scanner noise taken out at every state (Denoise Source, on for it)
-    assert face.sdvae.denoise_source
+    # the scan's detail is its source map, shown as measured where it was measured (Denoise Source off)
+    assert not face.sdvae.denoise_source
+    shown = addon.bridge.face_object.read_map(face.sdvae.image)
+    np.testing.assert_allclose(shown[fit.mask], fit.extracted_map_mm[fit.mask], atol=1e-6)
+    np.testing.assert_allclose(shown[~fit.mask], fit.fitted_map_mm[~fit.mask], atol=1e-6)
     rt = addon.bridge.live.runtime("default")
     source = np.where(fit.mask, fit.extracted_map_mm, fit.fitted_map_mm).astype(np.float32)
     code = np.asarray(fit.expression, np.float32)
+    face.sdvae.denoise_source = True  # on: the edit head's capture noise taken out at every state
     want = source + rt.edit_head.change(source, code, code, fit.age_years, denoise=True)
     shown = addon.bridge.face_object.read_map(face.sdvae.image)
     np.testing.assert_allclose(shown, want, atol=1e-5)
     assert np.abs(shown - source).max() > 1e-3  # the denoising did something
-    face.sdvae.denoise_source = False  # off: exactly the measured detail where it was measured
-    shown = addon.bridge.face_object.read_map(face.sdvae.image)
-    np.testing.assert_allclose(shown[fit.mask], fit.extracted_map_mm[fit.mask], atol=1e-6)
-    np.testing.assert_allclose(shown[~fit.mask], fit.fitted_map_mm[~fit.mask], atol=1e-6)
 
 
 def test_failed_fit_leaves_the_scene_as_it_was(scene_with_scan, fake_core, addon, ict_model, tmp_path):

@@ -278,6 +278,9 @@ def test_dense_refinement_recovers_the_shape_from_the_rays(ict_model, generator,
     assert map_err(before) > 5 * map_err(exact)
     assert map_err(ref.extraction) < 1.1 * map_err(exact)
     assert ref.stats["offset_rms_mm"][-1] < ref.stats["offset_rms_mm"][0]
+    # the other direction agrees (measured: the scan's points' median distance 0.34 → 0.026 mm), so it is kept
+    d = ref.stats["scan_to_surface_mm"]
+    assert ref.stats["accepted"] and d["after"]["median"] < 0.2 * d["before"]["median"]
 
 
 def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthetic):
@@ -393,6 +396,13 @@ def test_lee_perry_smith_end_to_end(ict_model, detail_model):
         assert d["with_extracted_map"][q] < 0.97 * d["before_details"][q]
     # a coarse, noisy real mesh: its detail is unlike the corpus' (measured: distance 6.6), so no age is read off it
     assert r["age_source"] == "fitted" and r["age_estimate"]["feature_distance"] > 5.0
+    # the face model cannot reach this head: refined on the rays alone, the scan's own points moved farther from the
+    # surface (measured: p90 1.52 → 2.29 mm), so the ICP fit was kept
+    ref = r["refinement"]
+    assert (
+        not ref["accepted"]
+        and ref["scan_to_surface_mm"]["after"]["p90"] > 1.02 * ref["scan_to_surface_mm"]["before"]["p90"]
+    )
     assert any("give the age" in w for w in fit.warnings)
 
 
@@ -449,8 +459,9 @@ def test_eval_fit_scan_scores_the_products_maps_and_edits(tmp_path):
     assert case["rmse_mm"]["extracted"]["visible"] < 0.85 * zero
     assert case["rmse_mm"]["completed_denoised"]["visible"] < 0.85 * zero
     # editing the completed map beats leaving the decoded map unchanged (the scan's detail is kept)
-    assert case["edit_rmse_mm"]["residual_head_denoised"] < case["edit_rmse_mm"]["unchanged"]
+    assert case["edit_rmse_mm"]["residual_head"] < case["edit_rmse_mm"]["unchanged"]
     t = s["targets"]
+    assert t["visible_extracted_le_half_zero"] == (s["extracted_visible_mm"] <= 0.5 * s["zero_visible_mm"])
     assert t["visible_denoised_le_half_zero"] == (s["completed_denoised_visible_mm"] <= 0.5 * s["zero_visible_mm"])
     assert t["edit_head_below_unchanged_completed"] == (s["edit_residual_head_mm"] < s["edit_unchanged_completed_mm"])
     files = write_report(r, tmp_path / "scan.json")

@@ -149,8 +149,10 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
             "time_s": fit.report["time_s"],
         }
         cases.append(case)
-        shown = clean if dm.edit_head is not None else completed  # what Fit to Scan's Scan detail shows
-        pictures.append((truth, fit.extracted_map_mm, pca_map, fit.fitted_map_mm, shown, fit.mask, syn.missing, hole))
+        # what Fit to Scan's Scan detail shows (Denoise Source off)
+        pictures.append(
+            (truth, fit.extracted_map_mm, pca_map, fit.fitted_map_mm, completed, fit.mask, syn.missing, hole)
+        )
         say(f"case {k} ({hole}, {syn.units}, {len(syn.scan.vertices):,} vertices): visible zero/extracted/PCA/SDVAE "
             + "/".join(f"{rows[m]['visible']:.4f}" for m in ("zero", "extracted", "pca128", "sdvae"))
             + " mm, missing zero/PCA/SDVAE "
@@ -179,6 +181,8 @@ def _summary(cases: list[dict]) -> dict:
         "missing_sdvae_below_pca": out["sdvae_missing_mm"] < out["pca128_missing_mm"],
         "missing_sdvae_below_zero": out["sdvae_missing_mm"] < out["zero_missing_mm"],
         "edit_direct_below_unchanged": out["edit_direct_mm"] < out["edit_unchanged_mm"],
+        # what Fit to Scan's Scan detail shows where the scan was measured
+        "visible_extracted_le_half_zero": out["extracted_visible_mm"] <= 0.5 * out["zero_visible_mm"],
     }
     if "completed_denoised_visible_mm" in out:
         t = out["targets"]
@@ -188,8 +192,8 @@ def _summary(cases: list[dict]) -> dict:
 
 
 def write_report(report: dict, out: Path) -> list[Path]:
-    """REPORT.json and REPORT.png (one case per row: truth, extracted, PCA-128 fit, SDVAE fit, the completed map
-    denoised, mask), atomically."""
+    """REPORT.json and REPORT.png (one case per row: truth, extracted, PCA-128 fit, SDVAE fit, the completed map,
+    mask), atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -200,7 +204,7 @@ def write_report(report: dict, out: Path) -> list[Path]:
     atomic_write_text(out, json.dumps(data, indent=1) + "\n")
     pics = report["_pictures"]
     fig, axes = plt.subplots(len(pics), 6, figsize=(12, 2.1 * len(pics)), squeeze=False)
-    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "completed, denoised", "valid (light), hole (dark)")
+    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "completed (Scan detail)", "valid (light), hole (dark)")
     for row, (truth, ex, pca_map, fitted, shown, mask, missing, hole) in zip(axes, pics, strict=True):
         for ax, img, title in zip(row[:5], (truth, ex, pca_map, fitted, shown), titles[:5], strict=True):
             ax.imshow(img, origin="lower", cmap="RdBu_r", vmin=-0.12, vmax=0.12)

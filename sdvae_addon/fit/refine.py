@@ -10,6 +10,12 @@ identity and expression coefficients and a small rigid (and, for scans without a
 
     r_t ≈ n_t · (Σ_k Δc_k ∂p_t/∂c_k + ω × p_t + τ + σ p_t)
 
+The rays measure one direction only (the model's normals onto the scan). The other direction decides whether the
+result is kept: the scan's points' distances to the refined surface (median and 90th percentile) must not grow by
+more than 2 %, else the ICP fit stands. On synthetic scans both directions improve; on the real LeePerrySmith head,
+whose shape the face model cannot reach, the rays' median offset fell 0.59 → 0.42 mm while the scan's points moved
+farther (90th percentile 1.75 → 2.33 mm), so there the ICP fit is kept.
+
 robustly weighted (Huber), with the expression kept in [0, 1] (active set) and a weak ridge on the coefficients.
 The detail itself is high-pass and nearly orthogonal to the model's smooth modes, so it does not bias the step.
 Only texels measured in the first extraction take part (rays that start to hit the scan's cut edges as the
@@ -23,6 +29,7 @@ import functools
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .align import Similarity
@@ -34,8 +41,12 @@ class RefineConfig:
     iterations: int = 2  # Gauss-Newton steps, each followed by a new extraction (two converge on eval-fit scan)
     prior: float = 1e-7  # ridge per coefficient², in cm² per unit of total weight (the ICP fit uses 2e-6: 20× more)
     huber: float = 2.0  # residuals beyond this many robust standard deviations are down-weighted
+    reject: float = 4.0  # and beyond this many they do not count
     reweights: int = 2  # weighted solves per step
     max_texels: int = 40_000  # texels used per step (a random subset beyond that)
+    scan_points: int = 20_000  # scan points whose distances to the surface decide whether the refinement is kept
+    tangential_mm: float = 2.0  # a point counts when it lies within this distance of its nearest texel's normal
+    accept: float = 1.02  # kept when their median and 90th percentile grow by at most this factor
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -90,8 +101,11 @@ def refine_from_rays(
     coarse = (rows // ss) * face_mask.shape[1] + cols // ss  # each sub-texel's texel
     inside = face_mask.ravel()[coarse] > 0
     rng = np.random.default_rng(seed)
-    stats = {"offset_rms_mm": [], "residual_rms_mm": []}
-    first = None
+    pts = geom.vertices[rng.choice(len(geom.vertices), min(config.scan_points, len(geom.vertices)), replace=False)]
+    stats = {"offset_rms_mm": [], "offset_median_mm": [], "residual_rms_mm": []}
+    first = distances = None
+    candidates = np.flatnonzero(inside)
+    start = (ident.copy(), expr.copy(), sim)
     for _ in range(config.iterations):
         verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
         extraction = extract_detail(sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config)
@@ -104,9 +118,13 @@ def refine_from_rays(
             break
         if len(idx) > config.max_texels:
             idx = np.sort(rng.choice(idx, config.max_texels, replace=False))
-        p, n = surface_at_texels(sampler, verts)
-        p, n = p[idx], n[idx]
+        p_all, n_all = surface_at_texels(sampler, verts)
+        if distances is None:
+            distances = _scan_distances(pts, sim, p_all, n_all, candidates, mm_per_unit, extract_config, config)
         f = sim.scale * mm_per_unit  # mm per model cm
+        stats["offset_rms_mm"].append(float(np.sqrt(np.mean(raw[idx] ** 2))))
+        stats["offset_median_mm"].append(float(np.median(np.abs(raw[idx]))))
+        p, n = p_all[idx], n_all[idx]
         r = raw[idx] / f  # cm along the normal
         rows_m = m[idx]
         jc = sum((rows_m @ basis[..., d]) * n[:, d : d + 1] for d in range(3))  # (N, K): n · d p_t / d c_k
@@ -126,7 +144,7 @@ def refine_from_rays(
             res = r - jac @ x
             scale = 1.4826 * np.median(np.abs(res)) + 1e-12
             w = np.minimum(1.0, config.huber * scale / np.maximum(np.abs(res), 1e-12))
-        stats["offset_rms_mm"].append(float(np.sqrt(np.mean(r**2)) * f))
+            w[np.abs(res) > config.reject * scale] = 0.0  # another surface (an eyeball, the mouth's inside, a stray)
         stats["residual_rms_mm"].append(float(np.sqrt(np.mean(w * res**2)) * f))
         ident = ident + x[:n_id]
         expr = np.clip(expr + x[n_id:k], 0.0, 1.0)
@@ -139,8 +157,34 @@ def refine_from_rays(
             sim.translation + sim.scale * sim.rotation @ tau,
         )
     verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
+    if distances is not None:  # the other direction must not get worse: the scan's points to the refined surface
+        p_all, n_all = surface_at_texels(sampler, verts)
+        after = _scan_distances(pts, sim, p_all, n_all, candidates, mm_per_unit, extract_config, config)
+        stats["scan_to_surface_mm"] = {"before": distances, "after": after}
+        stats["accepted"] = bool(after["median"] <= config.accept * distances["median"]
+                                 and after["p90"] <= config.accept * distances["p90"])  # fmt: skip
+        if not stats["accepted"]:
+            ident, expr, sim = start
+            verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
     extraction = extract_detail(final_sampler or sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config)
     return Refinement(ident, expr, sim, extraction, stats)
+
+
+def _scan_distances(pts, sim, p_all, n_all, candidates, mm_per_unit, extract_config, config) -> dict:
+    """Median and 90th percentile (mm) of the scan points' point-to-plane distances to their nearest texel point,
+    for points within the extraction's reach along the normal and `tangential_mm` across it."""
+    f = sim.scale * mm_per_unit
+    q = sim.inverse_apply(pts)
+    d, j = cKDTree(p_all[candidates]).query(q, distance_upper_bound=(extract_config.far_mm + config.tangential_mm) / f)
+    hit = np.isfinite(d)
+    t = candidates[j[hit]]
+    delta = q[hit] - p_all[t]
+    along = np.abs((delta * n_all[t]).sum(1)) * f
+    across = np.linalg.norm(delta - ((delta * n_all[t]).sum(1))[:, None] * n_all[t], axis=1) * f
+    a = along[(along <= extract_config.far_mm) & (across <= config.tangential_mm)]
+    if len(a) == 0:
+        return {"median": float("inf"), "p90": float("inf"), "points": 0}
+    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "points": int(len(a))}
 
 
 def _solve_boxed(a: np.ndarray, b: np.ndarray, expr: np.ndarray, n_id: int, k: int) -> np.ndarray:

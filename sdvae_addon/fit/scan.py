@@ -270,6 +270,7 @@ def fit_scan(
         "coverage": extraction.coverage,
         "rejected_texels": extraction.rejected,
         "detail_rmse_valid_mm": detail.stats["rmse_valid_mm"],
+        "refinement": shape.stats.get("refine"),  # the last round's dense refinement: kept or not, and why
         "age_years": detail.age_years,
         "age_source": age_source,
         "age_estimate": age_estimate,
@@ -296,8 +297,7 @@ def _refine(model, sampler, final, shape: ShapeFit, init: Similarity, geom, unit
         init.rotation.T @ sim.rotation,
         init.rotation.T @ (sim.translation - init.translation) / init.scale,
     )
-    stats = dict(shape.stats, refine_offset_rms_mm=ref.stats["offset_rms_mm"],
-                 refine_residual_rms_mm=ref.stats["residual_rms_mm"])  # fmt: skip
+    stats = dict(shape.stats, refine=ref.stats)
     return ShapeFit(sim, ref.identity, ref.expression, delta, stats), ref.extraction
 
 
