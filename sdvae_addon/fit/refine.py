@@ -10,16 +10,17 @@ identity and expression coefficients and a small rigid (and, for scans without a
 
     r_t ≈ n_t · (Σ_k Δc_k ∂p_t/∂c_k + ω × p_t + τ + σ p_t)
 
+robustly weighted (Huber; beyond 4 robust standard deviations a residual is another surface and does not count), with
+the expression kept in [0, 1] (active set) and a weak ridge on the coefficients. The detail itself is high-pass and
+nearly orthogonal to the model's smooth modes, so it does not bias the step. Only texels measured in the first
+extraction take part (rays that start to hit the scan's cut edges as the unobserved side moves would otherwise pull
+it further).
+
 The rays measure one direction only (the model's normals onto the scan). The other direction decides whether the
 result is kept: the scan's points' distances to the refined surface (median and 90th percentile) must not grow by
 more than 2 %, else the ICP fit stands. On synthetic scans both directions improve; on the real LeePerrySmith head,
-whose shape the face model cannot reach, the rays' median offset fell 0.59 → 0.42 mm while the scan's points moved
-farther (90th percentile 1.75 → 2.33 mm), so there the ICP fit is kept.
-
-robustly weighted (Huber), with the expression kept in [0, 1] (active set) and a weak ridge on the coefficients.
-The detail itself is high-pass and nearly orthogonal to the model's smooth modes, so it does not bias the step.
-Only texels measured in the first extraction take part (rays that start to hit the scan's cut edges as the
-unobserved side moves would otherwise pull it further).
+whose shape the face model cannot reach, the rays' median offset fell 0.59 → 0.48 mm while the scan's points moved
+farther (90th percentile 1.52 → 2.29 mm), so there the ICP fit is kept.
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ class Refinement:
     expression: np.ndarray  # (E,) float64 in [0, 1]
     similarity: Similarity  # model cm -> scan units
     extraction: Extraction  # of the refined surface
-    stats: dict  # per step: rms of the measured offsets before the step and of the weighted residual after, mm
+    stats: dict  # per step (mm): offsets' rms and median before it, weighted residual after; the scan's points'
+    # distances before and after ("scan_to_surface_mm") and whether the refinement was kept ("accepted")
 
 
 @functools.lru_cache(maxsize=2)
