@@ -11,10 +11,12 @@ identity and expression coefficients and a small rigid (and, for scans without a
     r_t ≈ n_t · (Σ_k Δc_k ∂p_t/∂c_k + ω × p_t + τ + σ p_t)
 
 robustly weighted (Huber; beyond 4 robust standard deviations a residual is another surface and does not count), with
-the expression kept in [0, 1] (active set) and a weak ridge on the coefficients. The detail itself is high-pass and
-nearly orthogonal to the model's smooth modes, so it does not bias the step. Only texels measured in the first
-extraction take part (rays that start to hit the scan's cut edges as the unobserved side moves would otherwise pull
-it further).
+the expression kept in [0, 1] (active set) and a weak ridge towards the ICP fit's coefficients, so what the rays
+cannot see (a half scan's other side) stays about where that fit put it (a ridge of 1e-7 towards zero let the
+half scan's surface error grow 0.47 → 0.83 mm; towards the ICP fit 0.64, and 0.44 at 1e-6). The detail itself is
+high-pass and nearly orthogonal to the model's smooth modes, so it does not bias the step. Only texels measured in
+the first extraction take part (rays that start to hit the scan's cut edges as the unobserved side moves would
+otherwise pull it further).
 
 The rays measure one direction only (the model's normals onto the scan). The other direction decides whether the
 result is kept: the scan's points' distances to the refined surface (median and 90th percentile) must not grow by
@@ -40,7 +42,8 @@ from .extract import ExtractConfig, Extraction, ScanGeometry, TexelSampler, extr
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
     iterations: int = 2  # Gauss-Newton steps, each followed by a new extraction (two converge on eval-fit scan)
-    prior: float = 1e-7  # ridge per coefficient², in cm² per unit of total weight (the ICP fit uses 2e-6: 20× more)
+    prior: float = 1e-6  # ridge per coefficient² towards the ICP fit's, in cm² per unit of total weight (1e-7: the
+    # half scan's extraction 0.0302 against 0.0311 mm, but its unseen side 0.64 mm off against 0.44)
     huber: float = 2.0  # residuals beyond this many robust standard deviations are down-weighted
     reject: float = 4.0  # and beyond this many they do not count
     reweights: int = 2  # weighted solves per step
@@ -108,6 +111,7 @@ def refine_from_rays(
     first = distances = None
     candidates = np.flatnonzero(inside)
     start = (ident.copy(), expr.copy(), sim)
+    c_start = np.concatenate([ident, expr])
     for _ in range(config.iterations):
         verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
         extraction = extract_detail(sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config)
@@ -141,7 +145,7 @@ def refine_from_rays(
             reg = np.zeros(jac.shape[1])
             reg[:k] = config.prior * w.sum()
             a[np.diag_indices_from(a)] += reg
-            b[:k] -= reg[:k] * c0
+            b[:k] -= reg[:k] * (c0 - c_start)
             x = _solve_boxed(a, b, expr, n_id, k)
             res = r - jac @ x
             scale = 1.4826 * np.median(np.abs(res)) + 1e-12
