@@ -4,7 +4,8 @@ extraction error came from").
 For each case: the extracted map's RMSE against the true map over the measured, visible texels, with
   - the true large-scale surface and pose, without the scan's noise and with it, at 1, 2 and 3 rays a texel side;
   - the fitted surface of the ICP fit alone (`FitConfig.refine.iterations = 0`, one ray a texel), and
-  - the fitted surface with the dense refinement on the rays (the default, one ray a texel and the default 2 × 2).
+  - the fitted surface with the dense refinement on the rays (the default, one ray a texel and the default 2 × 2);
+and the seconds one extraction takes at each ray count.
 
     python scripts/scan_extraction_budget.py [--cases 0 1 2 3] [--json]
 
@@ -17,6 +18,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -50,8 +52,11 @@ def budget(case: int, model, gen, dm) -> dict:
         geom = ScanGeometry.build(syn.scan.vertices, syn.scan.faces)
         mpu = 10.0 / UNITS_PER_CM[syn.units]
         for ss in (1, 2, 3):
-            ex = extract_detail(texel_sampler(model, 256 * ss, 1), syn.base_cm, syn.similarity, mpu, geom, face)
+            sampler = texel_sampler(model, 256 * ss, 1)
+            start = time.perf_counter()
+            ex = extract_detail(sampler, syn.base_cm, syn.similarity, mpu, geom, face)
             out[f"{noise_key}_{ss}x{ss}_mm"] = _rmse(ex, syn.map_mm, visible)
+            out[f"{noise_key}_{ss}x{ss}_s"] = time.perf_counter() - start  # one extraction (sampler built before)
     out["zero_mm"] = float(np.sqrt(np.mean(syn.map_mm[visible & ex.mask] ** 2)))
     for key, cfg in (("icp_fit_1x1", FitConfig(refine=dataclasses.replace(FitConfig().refine, iterations=0))),
                      ("refined_fit_2x2", FitConfig())):  # fmt: skip

@@ -31,7 +31,7 @@ class ExtractConfig:
     spike_mm: float = 0.6  # a texel this far from its neighbours' median is noise or a stray hit
     candidates: int = 16  # scan triangles (or points) tested per ray
     supersample: int = 2  # rays per texel side: each texel is the mean of ss × ss sub-texel rays (the scan's noise
-    # averages over the texel's footprint: on `eval-fit scan`'s scans 0.0336 → 0.0293 mm with the true shape)
+    # averages over the texel's footprint: `scripts/scan_extraction_budget.py`, true surface, 0.0279 → 0.0255 mm)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -196,17 +196,18 @@ def extract_detail(
     geom: ScanGeometry,
     face_mask: np.ndarray,
     config: ExtractConfig = ExtractConfig(),
+    surface: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Extraction:
     """The detail map of the scan over the fitted face (coarse model vertices in cm, model frame).
 
     to_scan: the fitted `Similarity` (model cm -> scan units); mm_per_unit: the scan's unit; face_mask (H, W).
     `sampler` is for H × ss texels (`texel_sampler(model, H * config.supersample, levels)`): each texel averages
-    its ss × ss sub-texel rays."""
+    its ss × ss sub-texel rays. `surface`: `surface_at_texels(sampler, vertices_cm)` when the caller has it."""
     size = face_mask.shape[0]
     ss = sampler.size // size
     if ss * size != sampler.size:
         raise ValueError(f"internal error: a {sampler.size}-texel sampler cannot supersample a {size}-texel map")
-    p_cm, n = surface_at_texels(sampler, vertices_cm)
+    p_cm, n = surface if surface is not None else surface_at_texels(sampler, vertices_cm)
     origins = to_scan.apply(p_cm)
     dirs = n @ to_scan.rotation.T
     hits = cast_rays(geom, origins, dirs, 2 * config.far_mm / mm_per_unit, config.candidates)

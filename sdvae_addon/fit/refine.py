@@ -114,7 +114,8 @@ def refine_from_rays(
     c_start = np.concatenate([ident, expr])
     for _ in range(config.iterations):
         verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
-        extraction = extract_detail(sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config)
+        p_all, n_all = surface_at_texels(sampler, verts)
+        extraction = extract_detail(sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config, (p_all, n_all))
         raw = extraction.raw_mm.ravel()[coarse]  # the texel's mean offset, used at each of its sub-texel points
         ok = np.isfinite(raw) & inside
         first = ok if first is None else first
@@ -124,7 +125,6 @@ def refine_from_rays(
             break
         if len(idx) > config.max_texels:
             idx = np.sort(rng.choice(idx, config.max_texels, replace=False))
-        p_all, n_all = surface_at_texels(sampler, verts)
         if distances is None:
             distances = _scan_distances(pts, sim, p_all, n_all, candidates, mm_per_unit, extract_config, config)
         f = sim.scale * mm_per_unit  # mm per model cm
@@ -163,8 +163,8 @@ def refine_from_rays(
             sim.translation + sim.scale * sim.rotation @ tau,
         )
     verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
+    p_all, n_all = surface_at_texels(sampler, verts)
     if distances is not None:  # the other direction must not get worse: the scan's points to the refined surface
-        p_all, n_all = surface_at_texels(sampler, verts)
         after = _scan_distances(pts, sim, p_all, n_all, candidates, mm_per_unit, extract_config, config)
         stats["scan_to_surface_mm"] = {"before": distances, "after": after}
         stats["accepted"] = bool(after["median"] <= config.accept * distances["median"]
@@ -172,7 +172,10 @@ def refine_from_rays(
         if not stats["accepted"]:
             ident, expr, sim = start
             verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
-    extraction = extract_detail(final_sampler or sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config)
+            p_all, n_all = surface_at_texels(sampler, verts)
+    final = final_sampler or sampler
+    surface = (p_all, n_all) if final is sampler else None
+    extraction = extract_detail(final, verts, sim, mm_per_unit, geom, face_mask, extract_config, surface)
     return Refinement(ident, expr, sim, extraction, stats)
 
 
@@ -185,8 +188,9 @@ def _scan_distances(pts, sim, p_all, n_all, candidates, mm_per_unit, extract_con
     hit = np.isfinite(d)
     t = candidates[j[hit]]
     delta = q[hit] - p_all[t]
-    along = np.abs((delta * n_all[t]).sum(1)) * f
-    across = np.linalg.norm(delta - ((delta * n_all[t]).sum(1))[:, None] * n_all[t], axis=1) * f
+    along = (delta * n_all[t]).sum(1)
+    across = np.linalg.norm(delta - along[:, None] * n_all[t], axis=1) * f
+    along = np.abs(along) * f
     a = along[(along <= extract_config.far_mm) & (across <= config.tangential_mm)]
     if len(a) == 0:
         return {"median": float("inf"), "p90": float("inf"), "points": 0}
