@@ -378,6 +378,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(the untrained model is PCA-K); 'latent': K = --latent; 0 (default): none",
     )
     p.add_argument(
+        "--train-basis",
+        action="store_true",
+        help="let training move the linear path's PCA weights too (default: they stay PCA; the rest trains)",
+    )
+    p.add_argument(
         "--stream",
         action="store_true",
         help="train on identities generated without end (the corpus' generator settings); --data still validates",

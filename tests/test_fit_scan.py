@@ -483,3 +483,29 @@ def test_detail_fit_keeps_a_known_age(detail_model):
     assert held.stats["rmse_valid_mm"] < np.sqrt(np.mean(target**2))  # the code was fitted all the same
     with pytest.raises(ShapeError, match="age"):
         fit_sdvae(detail_model, target, mask, np.zeros(e), dataclasses.replace(cfg, age_years=500.0))
+
+
+def test_eval_fit_scan_pca_baseline_from_the_training_corpus(tmp_path, ict_model, generator):
+    """--pca-corpus: the PCA baseline is fitted on the corpus' training maps only (the data the checkpoint saw),
+    never its test identities."""
+    from sdvae_addon.corpus.store import Corpus, CorpusWriter
+    from sdvae_addon.fit.evaluate import EvalConfig, train_pca
+
+    rng = np.random.default_rng(0)
+    names = ("neutral", "smile", "anger")
+    w = CorpusWriter(tmp_path / "c", size=256, expression_names=names, code_names=ict_model.expression_names,
+                     meta={"seed": 0}, test_fraction=0.3, split_seed=1)  # fmt: skip
+    for i in range(6):  # each identity its own offset: the mean tells which maps went in
+        maps = (rng.normal(0, 0.02, (3, 256, 256)) + 0.01 * i).astype(np.float32)
+        codes = np.zeros((3, len(ict_model.expression_names)), np.float32)
+        w.write_identity(i, maps, np.full(3, 30.0, np.float32), np.arange(3), codes, np.arange(3) + 10 * i)
+    w.close()
+    corpus = Corpus(tmp_path / "c")
+    train = corpus.indices("train")
+    assert 0 < len(train) < len(corpus)
+    pca, n, source = train_pca(ict_model, generator, EvalConfig(pca_latent=4, pca_corpus=str(tmp_path / "c")))
+    assert n == len(train) and str(tmp_path / "c") in source
+    face = generator.anatomy.face_mask > 0
+    want = corpus.maps(train).mean(0)[face]
+    assert np.abs(pca.mean_mm - want).max() < 1e-5
+    assert np.abs(pca.mean_mm - corpus.maps(np.arange(len(corpus))).mean(0)[face]).max() > 1e-3

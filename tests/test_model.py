@@ -177,6 +177,32 @@ def test_validation_identities_and_best_checkpoint(tiny_corpus, tmp_path):
     assert checkpoint.load(tmp_path / "run" / "checkpoint.safetensors").train_state["step"] == 12
 
 
+def test_basis_run_validates_pca_first_and_keeps_its_weights(tiny_corpus, tmp_path):
+    """A run with a linear path validates the untrained model (PCA-K) at step 0, so the best checkpoint is never
+    worse than PCA on validation, and training leaves the frozen PCA weights exactly as initialised."""
+    from sdvae_addon.corpus.store import Corpus
+    from sdvae_addon.model.train import _init_basis, face_mask, split_validation
+
+    mcfg = ModelConfig(size=32, latent=8, basis=8)
+    cfg = TrainConfig(steps=6, batch=4, val_every=3, ckpt_every=6, bf16=False, val_identities=2)
+    list(train(tiny_corpus, tmp_path / "run", mcfg, cfg))
+    history = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert history[0]["step"] == 0 and "val_rmse_mm" in history[0]
+    vals = {h["step"]: h["val_rmse_mm"] for h in history if "val_rmse_mm" in h}
+    assert set(vals) == {0, 3, 6}
+    best = checkpoint.load(tmp_path / "run")
+    assert best.train_state["val_rmse_mm"] == pytest.approx(min(vals.values()))
+    corpus = Corpus(tiny_corpus)
+    rows, _ = split_validation(corpus, corpus.indices("train"), 2, 0)
+    torch.manual_seed(0)
+    fresh = SDVAE(mcfg)
+    _init_basis(fresh, corpus, rows, face_mask(corpus, rows), 0)
+    trained = checkpoint.load(tmp_path / "run" / "checkpoint.safetensors").model
+    assert torch.equal(trained.encoder.project.weight, fresh.encoder.project.weight)
+    assert torch.equal(trained.decoder.coef.weight[:, :8], fresh.decoder.coef.weight[:, :8])
+    assert not torch.equal(trained.decoder.out.weight, fresh.decoder.out.weight)
+
+
 def test_resume_continues_at_the_same_step_with_the_same_result(tiny_corpus, tmp_path):
     cfg = TrainConfig(steps=8, batch=4, val_every=100, ckpt_every=4, bf16=False)
     straight = list(train(tiny_corpus, tmp_path / "a", TINY, cfg))
@@ -323,3 +349,42 @@ def test_linear_path_starts_as_pca_and_survives_checkpoints(tmp_path):
         ModelConfig(basis=-1)
     with pytest.raises(ShapeError, match="components"):
         init_from_pca(SDVAE(ModelConfig(size=size, latent=k, basis=k + 1)), pca.mean_mm, pca.components, std, mask)
+
+
+def test_frozen_linear_path_stays_pca_while_the_rest_trains():
+    """freeze_linear_path: Adam steps leave the encoder's projection and the decoder's z_id columns of the
+    coefficients exactly as PCA set them, while the conditions' columns, the convolutions and the encoder's own
+    head move; unfrozen, the PCA weights move too."""
+    from sdvae_addon.model.net import init_from_pca
+    from sdvae_addon.model.train import freeze_linear_path
+
+    rng = np.random.default_rng(1)
+    size, k = 32, 4
+    mask = np.ones((size, size), bool)
+    comps = np.linalg.qr(rng.normal(size=(size * size, k)))[0].T.astype(np.float32)
+    maps = torch.from_numpy(rng.normal(0, 0.05, (8, 1, size, size)).astype(np.float32))
+    codes, ages = torch.from_numpy(rng.uniform(0, 1, (8, 53)).astype(np.float32)), torch.zeros(8)
+    moved = {}
+    for frozen in (True, False):
+        torch.manual_seed(0)
+        net = SDVAE(ModelConfig(size=size, latent=k, basis=k))
+        init_from_pca(net, np.zeros(size * size), comps, np.full(k, 0.5), mask)
+        if frozen:
+            freeze_linear_path(net)
+        before = {n: p.detach().clone() for n, p in net.named_parameters()}
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+        for _ in range(3):
+            opt.zero_grad()
+            mu, _ = net.encode(maps)
+            ((net.decode(mu, codes, ages) - maps) ** 2).sum().backward()
+            opt.step()
+        after = dict(net.named_parameters())
+
+        def change(name, cols=slice(None), after=after, before=before):
+            return float((after[name].detach() - before[name])[..., cols].abs().max())
+
+        moved[frozen] = (change("encoder.project.weight"), change("decoder.coef.weight", slice(0, k)))
+        assert change("decoder.coef.weight", slice(k, None)) > 1e-4  # the conditions still shape the coefficients
+        assert change("decoder.out.weight") > 1e-4 and change("encoder.fc.weight") > 1e-4
+    assert moved[True] == (0.0, 0.0)
+    assert min(moved[False]) > 1e-4

@@ -106,7 +106,8 @@ def cmd_eval_fit(args) -> int:
         return _eval_image(args)
     from .evaluate import EvalConfig, evaluate_scan_fits, write_report
 
-    cfg = EvalConfig(cases=args.cases, seed=args.seed, levels=args.levels, known_age=args.known_age)
+    cfg = EvalConfig(cases=args.cases, seed=args.seed, levels=args.levels, known_age=args.known_age,
+                     pca_corpus=args.pca_corpus)  # fmt: skip
     report = evaluate_scan_fits(cfg, checkpoint=args.checkpoint, progress=_printer())
     out = Path(args.out)
     paths = write_report(report, out)
@@ -198,6 +199,9 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--known-age", action="store_true",
                    help="scan: give each fit the scan's true age (fit-scan --age) instead of fitting it")  # fmt: skip
     p.add_argument("--levels", type=whole(1), default=2, help="subdivision of the synthetic scans (default 2)")
+    p.add_argument("--pca-corpus", metavar="DIR",
+                   help="scan: fit the PCA-128 baseline on this corpus' training maps (the data the checkpoint "
+                   "saw; e.g. data/corpus) instead of 320 generator maps")  # fmt: skip
     p.add_argument("--checkpoint", default="default", help="detail model")
     p.add_argument(
         "--corpus",

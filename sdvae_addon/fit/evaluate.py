@@ -30,7 +30,10 @@ class EvalConfig:
     seed: int = 0
     levels: int = 2  # subdivision of the synthetic scans (2: ~170k vertices before decimation)
     pca_latent: int = 128
-    pca_identities: int = 16  # x 20 expressions of the training seed
+    pca_identities: int = 16  # x 20 expressions of the training seed (when pca_corpus is None)
+    # The stored corpus the checkpoint was trained on: PCA-128 is then fitted on its training maps (up to
+    # PCA_CORPUS_MAPS), the data the SDVAE saw; None: on pca_identities generator identities (fast, for tests).
+    pca_corpus: str | None = None
     known_age: bool = False  # give each fit the true age (`fit-scan --age`) instead of fitting it
 
 
@@ -38,18 +41,32 @@ def _rmse(a, b, mask) -> float | None:
     return float(np.sqrt(np.mean((a - b)[mask] ** 2))) if mask.any() else None
 
 
+PCA_CORPUS_MAPS = 8000  # as the linear path of `train --basis` (model/train.py)
+
+
 def train_pca(model, gen, cfg: EvalConfig):
-    """PCA-128 of generator maps of the training seed (each expression its own capture, as the corpus)."""
+    """PCA-128 of the corpus' training maps (cfg.pca_corpus) or of generator maps of the training seed (each
+    expression its own capture, as the corpus). Returns (PCA, number of maps, where they came from)."""
     from ..corpus.expressions import expression_table
     from ..model.baselines import PCABaseline
 
+    mask = gen.anatomy.face_mask > 0
+    if cfg.pca_corpus is not None:
+        from ..corpus.store import Corpus
+
+        corpus = Corpus(cfg.pca_corpus)
+        rows = corpus.indices("train")
+        rows = np.sort(np.random.default_rng(0).permutation(rows)[:PCA_CORPUS_MAPS])
+        pca = PCABaseline.fit(corpus.maps(rows), cfg.pca_latent, mask=mask, solver="randomized", seed=0)
+        return pca, len(rows), f"{len(rows)} training maps of {corpus.path}"
     table = expression_table(model.expression_names)
     maps = []
     for i in range(cfg.pca_identities):
         person = gen.identity(TRAIN_SEED, i)
         maps += [gen.render(person, code, capture=e) for e, code in enumerate(table)]
     maps = np.stack(maps)
-    return PCABaseline.fit(maps, cfg.pca_latent, mask=gen.anatomy.face_mask > 0), len(maps)
+    source = f"{len(maps)} generator maps of seed {TRAIN_SEED}"
+    return PCABaseline.fit(maps, cfg.pca_latent, mask=mask), len(maps), source
 
 
 def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", progress=None) -> dict:
@@ -67,8 +84,8 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
     dm = DetailModel.load(checkpoint)
     face = gen.anatomy.face_mask > 0.5
     t = time.perf_counter()
-    pca, n_train = train_pca(model, gen, cfg)
-    say(f"PCA-{cfg.pca_latent} on {n_train} generator maps of seed {TRAIN_SEED}: {time.perf_counter() - t:.0f} s")
+    pca, n_train, pca_source = train_pca(model, gen, cfg)
+    say(f"PCA-{cfg.pca_latent} on {pca_source}: {time.perf_counter() - t:.0f} s")
     table = expression_table(model.expression_names)
     cases, pictures = [], []
     for k in range(cfg.cases):
@@ -160,8 +177,8 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
             + " mm; edit unchanged/direct/residual " + "/".join(f"{case['edit_rmse_mm'][m]:.4f}"
                                                                 for m in ("unchanged", "direct", "residual"))
             + f"; {fit.report['time_s']['total']:.0f} s")  # fmt: skip
-    return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "cases": cases,
-            "summary": _summary(cases), "_pictures": pictures}  # fmt: skip
+    return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "pca_fitted_on": pca_source,
+            "cases": cases, "summary": _summary(cases), "_pictures": pictures}  # fmt: skip
 
 
 def _summary(cases: list[dict]) -> dict:

@@ -40,6 +40,7 @@ def cmd_train(args) -> int:
         stream_window=args.stream_window,
         stream_workers=args.stream_workers,
         threads=args.threads,
+        freeze_basis=not args.train_basis,
     )
     _check_corpus(args.data)  # before the progress bar: a missing corpus is one line, not a bar and a traceback
     import torch

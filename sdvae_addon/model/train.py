@@ -66,6 +66,11 @@ class TrainConfig:
     # torch threads (0: torch's default, less the stream's workers). On a loaded machine fewer threads than cores
     # run far faster (measured here with other jobs running: 0.19 s a step on 1 thread, 1.1 s on 2).
     threads: int = 0
+    # With a linear path (ModelConfig.basis): keep its PCA maps fixed (the encoder's projection and the decoder's
+    # identity-to-coefficient weights), so training adds to PCA-K and cannot drift from it; the conditions' share of
+    # the coefficients, the convolutions and everything else train. Adam moves every weight by about lr a step
+    # whatever its gradient, which walked the PCA path off its optimum (validation rose from step 250 on).
+    freeze_basis: bool = True
 
     def __post_init__(self):
         from .precision import normalise_setting
@@ -258,6 +263,20 @@ def _init_basis(net, corpus, train_rows, mask, seed: int) -> None:
     log.info("linear path: PCA-%d of %d training maps in %.1f s", k, len(rows), time.perf_counter() - t)
 
 
+def freeze_linear_path(net) -> None:
+    """Zero the gradients of the linear path's PCA weights (the encoder's projection and the decoder's columns for
+    z_id), so Adam never moves them (its update is 0 where the gradient has always been 0)."""
+    latent = net.config.latent
+
+    def identity_columns(grad):
+        grad = grad.clone()
+        grad[:, :latent] = 0
+        return grad
+
+    net.encoder.project.weight.register_hook(lambda grad: grad.new_zeros(grad.shape))
+    net.decoder.coef.weight.register_hook(identity_columns)
+
+
 def train(
     data, out, model_config: ModelConfig, cfg: TrainConfig, resume: bool = False, face_model: str | None = None
 ) -> Iterator[dict]:
@@ -320,6 +339,8 @@ def train(
     mask = face_mask(corpus, train_rows if len(train_rows) else corpus.indices("train"))
     if model_config.basis and start == 0:
         _init_basis(net, corpus, train_rows, mask, cfg.seed)
+    if model_config.basis and cfg.freeze_basis:
+        freeze_linear_path(net)
     val_rows = np.sort(val_rows)[: cfg.val_maps] if len(val_rows) else np.sort(train_rows)[: cfg.val_maps]
     best = min((h["val_rmse_mm"] for h in history if "val_rmse_mm" in h), default=math.inf)
     threads_before = torch.get_num_threads()
@@ -382,6 +403,14 @@ def train(
     net.train()
     step = start
     torch.set_num_threads(threads)
+    if model_config.basis and start == 0 and rank == 0:
+        # The untrained model is PCA-K: its validation figure is the one training must beat, and it stays a
+        # candidate for the best checkpoint (a run that never beats PCA ships PCA, not something worse).
+        row = {"step": 0, "samples": 0, "elapsed_s": elapsed0}
+        validation(row)
+        history.append(row)
+        best = row["val_rmse_mm"]
+        save_best(0, best)
     try:
         for step in range(start, cfg.steps):
             elapsed = elapsed0 + time.perf_counter() - t0
