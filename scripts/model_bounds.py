@@ -3,6 +3,8 @@
     python scripts/model_bounds.py generate --identities 1000 --out /tmp/bounds/stream.npy   # ~16 min, 2.6 GB
     python scripts/model_bounds.py pca --stream /tmp/bounds/stream.npy --data data/corpus     # ~10 min
     python scripts/model_bounds.py local-edit --stream /tmp/bounds/stream.npy --data data/corpus [--source capture]
+    python scripts/model_bounds.py energy                          # ~1 min: what the corpus' maps are made of
+    python scripts/model_bounds.py local-refine --data data/corpus  # ~2 min, 6 GB: a local stage after PCA
 
 `generate` draws fresh identities from the training stream (`train --stream`'s generator and seed, 1000 + the
 corpus seed: never a corpus identity), all 20 expressions each, as the corpus stores them (captured, misregistered,
@@ -14,7 +16,14 @@ the neutral map's 3×3 neighbourhood (and its products with the normalised age) 
 scores it on test identities against the generator's expected map at that expression, beside leaving the map
 unchanged and the training mean delta: with `--source capture` (default) the source is the corpus' neutral capture
 (a raw scan's situation: the fit also learns to remove capture noise), with `--source expected` the generator's
-expected neutral map (the fit, trained on captures, then removes texture that is real). Prints JSON.
+expected neutral map (the fit, trained on captures, then removes texture that is real). `energy` renders the
+generator's parts separately (dynamic wrinkle families, static lines, pores and texture, moles, anatomy, capture
+noise; each high-passed and masked as a corpus map) for 10 fresh identities at 4 expressions and prints each part's
+RMS and share of the maps' energy: what a model can learn and what no model can predict. `local-refine` asks
+whether a local stage after PCA could carry a decoder past it: PCA-128 is fitted on half of the training
+identities, and on the other half the best function of its reconstruction's 5 × 5 neighbourhood (linear, plus the
+centre's signed square and magnitude; weights per 32 × 32-texel block) predicting the map; scored on the test
+maps. Prints JSON.
 """
 
 from __future__ import annotations
@@ -163,6 +172,106 @@ def cmd_local_edit(args) -> dict:
     }
 
 
+def cmd_energy(args) -> dict:
+    from sdvae_addon.corpus.expressions import expression_table
+    from sdvae_addon.corpus.generator import OUTPUT_SCALE, DetailGenerator, age_factor
+    from sdvae_addon.corpus.preprocess import highpass
+    from sdvae_addon.facemodel.ict import load_ict
+
+    fm = load_ict()
+    gen = DetailGenerator(fm)
+    table = expression_table(fm.expression_names)
+    m = gen.anatomy.face_mask
+    face = m > 0.5
+    energy: dict[str, list[float]] = {}
+    for i in range(args.identities):
+        person = gen.identity(args.seed, i)
+        for e in (0, 1, 3, 18):  # neutral, smile, anger, brow raise
+            code, age = table[e], person.age
+            af = age_factor(age)
+            ramps = np.clip((age - person.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * af)
+            parts = {
+                "dynamic_families": gen.dynamic_map(person, code, age),
+                "static_lines": np.tensordot(ramps.astype(np.float32), person.static, axes=1),
+                "pores_and_texture": person.pores * (1 + 0.3 * af),
+                "moles": person.moles,
+                "anatomy": gen.anatomy_map(person, gen.flow.flow(code)),
+                "capture_noise": gen.capture_noise(person, e, age),
+            }
+            for k, v in parts.items():
+                hp = highpass(v * OUTPUT_SCALE, m) * m
+                energy.setdefault(k, []).append(float(np.mean(hp[face] ** 2)))
+            energy.setdefault("map", []).append(float(np.mean(gen.render(person, code, capture=e)[face] ** 2)))
+    total = float(np.mean(energy["map"]))
+    return {
+        k: {"rms_mm": float(np.sqrt(np.mean(v))), "share_of_map_energy": float(np.mean(v)) / total}
+        for k, v in energy.items()
+    }
+
+
+def cmd_local_refine(args) -> dict:
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    from sdvae_addon.model.baselines import PCABaseline
+
+    corpus, face = _corpus(args.data)
+    ids = np.unique(corpus.identity[corpus.indices("train")])
+    fit_rows = corpus.indices("train", identity=ids[: len(ids) // 2])
+    refine_rows = corpus.indices("train", identity=ids[len(ids) // 2 :])[::2]
+    test_rows = corpus.indices("test")
+    t = time.perf_counter()
+    pca = PCABaseline.fit(corpus.maps(fit_rows), 128, mask=face, solver="randomized", seed=0)
+    r, blocks = 2, 8
+    k = 2 * r + 1
+    nf, nb = k * k + 3, corpus.size // blocks
+
+    def features(rec):
+        win = sliding_window_view(np.pad(rec, ((0, 0), (r, r), (r, r))), (k, k), axis=(1, 2))
+        c = rec[..., None]
+        return np.concatenate([win.reshape(*rec.shape, k * k), c**2 * np.sign(c), np.abs(c), np.ones_like(c)], -1)
+
+    def chunks(rows, size=200):
+        for s in range(0, len(rows), size):
+            x = corpus.maps(rows[s : s + size])
+            yield x, pca.reconstruct(x)
+
+    def block(a, i, j):
+        return a[:, i * nb : (i + 1) * nb, j * nb : (j + 1) * nb]
+
+    gram = np.zeros((blocks, blocks, nf, nf))
+    rhs = np.zeros((blocks, blocks, nf))
+    for x, rec in chunks(refine_rows):
+        f = features(rec) * face[None, ..., None]
+        y = x * face
+        for i in range(blocks):
+            for j in range(blocks):
+                fb = block(f, i, j).reshape(-1, nf).astype(np.float64)
+                gram[i, j] += fb.T @ fb
+                rhs[i, j] += fb.T @ block(y, i, j).ravel()
+    g_all, r_all = gram.sum((0, 1)), rhs.sum((0, 1))
+    w_all = np.linalg.solve(g_all + 1e-3 * np.eye(nf), r_all)
+    lam = 1e-2 * np.trace(g_all) / nf / blocks**2  # each block's weights pulled towards the pooled ones
+    w = np.array(
+        [[np.linalg.solve(gram[i, j] + lam * np.eye(nf), rhs[i, j] + lam * w_all) for j in range(blocks)]
+         for i in range(blocks)]
+    )  # fmt: skip
+    err = {"pca": 0.0, "pooled": 0.0, "per_block": 0.0}
+    count = 0
+    for x, rec in chunks(test_rows):
+        f = features(rec)
+        pred = np.empty_like(rec)
+        for i in range(blocks):
+            for j in range(blocks):
+                block(pred, i, j)[...] = block(f, i, j) @ w[i, j]
+        for key, p in (("pca", rec), ("pooled", f @ w_all), ("per_block", pred)):
+            err[key] += float((((p - x) ** 2) * face).sum())
+        count += int(face.sum()) * len(x)
+    out = {f"{key}_test_rmse_mm": float(np.sqrt(v / count)) for key, v in err.items()}
+    out.update(pca_fitted_on_maps=len(fit_rows), refine_fitted_on_maps=len(refine_rows), test_maps=len(test_rows))
+    out["seconds"] = time.perf_counter() - t
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -170,6 +279,13 @@ def main(argv=None) -> int:
     g.add_argument("--identities", type=int, default=1000)
     g.add_argument("--workers", type=int, default=2)
     g.add_argument("--out", required=True)
+    e = sub.add_parser("energy", help="each generator part's share of the maps' energy")
+    e.add_argument("--identities", type=int, default=10)
+    e.add_argument("--seed", type=int, default=77, help="generator seed (77: not a corpus or stream seed)")
+    e.set_defaults(func=cmd_energy)
+    lr = sub.add_parser("local-refine", help="a local 5x5 stage after PCA-128: how far it gets")
+    lr.add_argument("--data", default="data/corpus")
+    lr.set_defaults(func=cmd_local_refine)
     for name, fn in (("generate", cmd_generate), ("pca", cmd_pca), ("local-edit", cmd_local_edit)):
         p = g if name == "generate" else sub.add_parser(name)
         p.add_argument("--data", default="data/corpus", help="the stored corpus (test identities, split, seed)")
