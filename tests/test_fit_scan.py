@@ -485,9 +485,9 @@ def test_detail_fit_keeps_a_known_age(detail_model):
         fit_sdvae(detail_model, target, mask, np.zeros(e), dataclasses.replace(cfg, age_years=500.0))
 
 
-def test_eval_fit_scan_pca_baseline_from_the_training_corpus(tmp_path, ict_model, generator):
-    """--pca-corpus: the PCA baseline is fitted on the corpus' training maps only (the data the checkpoint saw),
-    never its test identities."""
+def test_eval_fit_pca_baselines_from_the_training_corpus(tmp_path, ict_model, generator):
+    """eval-fit scan --pca-corpus and eval-fit image: the PCA baseline is fitted on the corpus' training maps (the
+    data the checkpoint saw), never its test identities."""
     from sdvae_addon.corpus.store import Corpus, CorpusWriter
     from sdvae_addon.fit.evaluate import EvalConfig, train_pca
 
@@ -509,3 +509,12 @@ def test_eval_fit_scan_pca_baseline_from_the_training_corpus(tmp_path, ict_model
     want = corpus.maps(train).mean(0)[face]
     assert np.abs(pca.mean_mm - want).max() < 1e-5
     assert np.abs(pca.mean_mm - corpus.maps(np.arange(len(corpus))).mean(0)[face]).max() > 1e-3
+    # eval-fit image's baseline: by default every training identity, never a test one
+    from sdvae_addon.fit import evaluate_image
+
+    pca_i, n_i = evaluate_image.train_pca(
+        corpus, evaluate_image.ImageEvalConfig(pca_latent=4), generator.anatomy.face_mask
+    )
+    assert n_i == len(train) and np.abs(pca_i.mean_mm - want).max() < 1e-5
+    few = evaluate_image.ImageEvalConfig(pca_latent=4, pca_identities=2)
+    assert evaluate_image.train_pca(corpus, few, generator.anatomy.face_mask)[1] == 6  # 2 identities x 3 maps
