@@ -174,7 +174,7 @@ def cmd_local_edit(args) -> dict:
 
 def cmd_energy(args) -> dict:
     from sdvae_addon.corpus.expressions import expression_table
-    from sdvae_addon.corpus.generator import OUTPUT_SCALE, DetailGenerator, age_factor
+    from sdvae_addon.corpus.generator import OUTPUT_SCALE, DetailGenerator
     from sdvae_addon.corpus.preprocess import highpass
     from sdvae_addon.facemodel.ict import load_ict
 
@@ -188,12 +188,10 @@ def cmd_energy(args) -> dict:
         person = gen.identity(args.seed, i)
         for e in (0, 1, 3, 18):  # neutral, smile, anger, brow raise
             code, age = table[e], person.age
-            af = age_factor(age)
-            ramps = np.clip((age - person.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * af)
             parts = {
                 "dynamic_families": gen.dynamic_map(person, code, age),
-                "static_lines": np.tensordot(ramps.astype(np.float32), person.static, axes=1),
-                "pores_and_texture": person.pores * (1 + 0.3 * af),
+                "static_lines": gen.static_lines(person, age),
+                "pores_and_texture": gen.texture(person, age),
                 "moles": person.moles,
                 "anatomy": gen.anatomy_map(person, gen.flow.flow(code)),
                 "capture_noise": gen.capture_noise(person, e, age),

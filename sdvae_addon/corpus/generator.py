@@ -292,13 +292,20 @@ class DetailGenerator:
         """(H, W) mm before scaling and high-pass: the wrinkle families at this code and age."""
         return np.tensordot(self.family_depths(ident, code, age), ident.layers, axes=1)
 
+    def static_lines(self, ident: Identity, age: float) -> np.ndarray:
+        """(H, W) mm before scaling and high-pass: the static fine lines at an age (onset groups ramping in)."""
+        ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * age_factor(age))
+        return np.tensordot(ramps.astype(np.float32), ident.static, axes=1)
+
+    def texture(self, ident: Identity, age: float) -> np.ndarray:
+        """(H, W) mm before scaling and high-pass: pores and fine relief at an age (deeper when old)."""
+        return ident.pores * (1.0 + 0.3 * age_factor(age))
+
     def static_map(self, ident: Identity, age: float, capture: int | None = None) -> np.ndarray:
         """(H, W) mm before scaling and high-pass: static lines (onset groups), pores, texture and moles. A capture
         records the fine texture through its own sub-texel resampling."""
-        af = age_factor(age)
-        ramps = np.clip((age - ident.onsets) / 10.0, 0.0, 1.0) * (0.85 + 0.45 * af)
-        lines = np.tensordot(ramps.astype(np.float32), ident.static, axes=1)
-        texture = ident.pores * (1.0 + 0.3 * af)
+        lines = self.static_lines(ident, age)
+        texture = self.texture(ident, age)
         if capture is not None:
             from .preprocess import warp
 

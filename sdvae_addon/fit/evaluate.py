@@ -32,7 +32,8 @@ class EvalConfig:
     pca_latent: int = 128
     pca_identities: int = 16  # x 20 expressions of the training seed (when pca_corpus is None)
     # The stored corpus the checkpoint was trained on: PCA-128 is then fitted on its training maps (up to
-    # PCA_CORPUS_MAPS), the data the SDVAE saw; None: on pca_identities generator identities (fast, for tests).
+    # baselines.CORPUS_PCA_MAPS), the data the SDVAE saw; None: on pca_identities generator identities (fast,
+    # for tests).
     pca_corpus: str | None = None
     known_age: bool = False  # give each fit the true age (`fit-scan --age`) instead of fitting it
 
@@ -41,24 +42,19 @@ def _rmse(a, b, mask) -> float | None:
     return float(np.sqrt(np.mean((a - b)[mask] ** 2))) if mask.any() else None
 
 
-PCA_CORPUS_MAPS = 8000  # as the linear path of `train --basis` (model/train.py)
-
-
 def train_pca(model, gen, cfg: EvalConfig):
     """PCA-128 of the corpus' training maps (cfg.pca_corpus) or of generator maps of the training seed (each
     expression its own capture, as the corpus). Returns (PCA, number of maps, where they came from)."""
     from ..corpus.expressions import expression_table
-    from ..model.baselines import PCABaseline
+    from ..model.baselines import PCABaseline, corpus_pca
 
     mask = gen.anatomy.face_mask > 0
     if cfg.pca_corpus is not None:
         from ..corpus.store import Corpus
 
         corpus = Corpus(cfg.pca_corpus)
-        rows = corpus.indices("train")
-        rows = np.sort(np.random.default_rng(0).permutation(rows)[:PCA_CORPUS_MAPS])
-        pca = PCABaseline.fit(corpus.maps(rows), cfg.pca_latent, mask=mask, solver="randomized", seed=0)
-        return pca, len(rows), f"{len(rows)} training maps of {corpus.path}"
+        pca, n = corpus_pca(corpus, corpus.indices("train"), cfg.pca_latent, mask)
+        return pca, n, f"{n} training maps of {corpus.path}"
     table = expression_table(model.expression_names)
     maps = []
     for i in range(cfg.pca_identities):

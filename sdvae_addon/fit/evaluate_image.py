@@ -38,7 +38,8 @@ class ImageEvalConfig:
     render_levels: int = 2
     pca_latent: int = 128
     # corpus TRAIN identities (x their 20 expressions) the PCA basis is fitted on; None: all of them (up to
-    # PCA_MAPS maps), the data the checkpoint was trained on (16 identities made a baseline that only had to lose)
+    # baselines.CORPUS_PCA_MAPS maps), the data the checkpoint was trained on (16 identities made a baseline that
+    # only had to lose)
     pca_identities: int | None = None
     corpus: str = "data/corpus"
     photos: str | None = None  # folder of real photos to fit end to end (None: ../shared/assets/photos)
@@ -126,17 +127,11 @@ def make_case(model, corpus, k: int, cfg: ImageEvalConfig, detail_model=None) ->
     return {"scene": scene, "truth": truth}
 
 
-PCA_MAPS = 8000  # as eval-fit scan's --pca-corpus and the linear path of `train --basis`
-
-
 def train_pca(corpus, cfg: ImageEvalConfig, face_mask: np.ndarray):
-    from ..model.baselines import PCABaseline
+    from ..model.baselines import corpus_pca
 
     ids = corpus.train_identities[: cfg.pca_identities]
-    rows = corpus.indices("train", identity=ids)
-    rows = np.sort(np.random.default_rng(0).permutation(rows)[:PCA_MAPS])
-    pca = PCABaseline.fit(corpus.maps(rows), cfg.pca_latent, mask=face_mask > 0, solver="randomized", seed=0)
-    return pca, len(rows)
+    return corpus_pca(corpus, corpus.indices("train", identity=ids), cfg.pca_latent, face_mask > 0)
 
 
 def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="default", mediapipe_model=None,

@@ -112,9 +112,11 @@ def refine_from_rays(
     candidates = np.flatnonzero(inside)
     start = (ident.copy(), expr.copy(), sim)
     c_start = np.concatenate([ident, expr])
+    start_surface = None  # the ICP fit's vertices and texel surface (the first step's; kept if the refinement is not)
     for _ in range(config.iterations):
         verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
         p_all, n_all = surface_at_texels(sampler, verts)
+        start_surface = start_surface or (verts, p_all, n_all)
         extraction = extract_detail(sampler, verts, sim, mm_per_unit, geom, face_mask, extract_config, (p_all, n_all))
         raw = extraction.raw_mm.ravel()[coarse]  # the texel's mean offset, used at each of its sub-texel points
         ok = np.isfinite(raw) & inside
@@ -171,8 +173,7 @@ def refine_from_rays(
                                  and after["p90"] <= config.accept * distances["p90"])  # fmt: skip
         if not stats["accepted"]:
             ident, expr, sim = start
-            verts = np.asarray(model.vertices(ident.astype(np.float32), expr.astype(np.float32)))
-            p_all, n_all = surface_at_texels(sampler, verts)
+            verts, p_all, n_all = start_surface
     final = final_sampler or sampler
     surface = (p_all, n_all) if final is sampler else None
     extraction = extract_detail(final, verts, sim, mm_per_unit, geom, face_mask, extract_config, surface)

@@ -500,6 +500,16 @@ class BilinearBaseline:
 # ------------------------------------------------------------------------------------------------------------ RMSE
 
 
+CORPUS_PCA_MAPS = 8000  # stored maps a PCA of a corpus is fitted on at most (7,200 training maps in corpus v3)
+
+
+def corpus_pca(corpus, rows, latent: int, mask, seed: int = 0, max_maps: int = CORPUS_PCA_MAPS):
+    """PCA-`latent` of a corpus' maps at `rows` (a seeded random `max_maps` of them when there are more), randomized
+    SVD: the linear path of `train --basis` and the PCA baselines of `eval-fit`. Returns (PCABaseline, maps used)."""
+    rows = np.sort(np.random.default_rng(seed).permutation(np.asarray(rows))[:max_maps])
+    return PCABaseline.fit(corpus.maps(rows), latent, mask, solver="randomized", seed=seed), len(rows)
+
+
 def per_map_rmse(pred, target, mask=None) -> np.ndarray:
     """RMSE (mm) of each map over the used pixels: pred, target (..., H, W) mm → (...,) float64."""
     p, t = np.asarray(pred), np.asarray(target)

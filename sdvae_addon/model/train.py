@@ -243,24 +243,19 @@ def _stream_batches(corpus, cfg: TrainConfig, world: int, rank: int, face_model)
     return StreamBatches(schedule, IdentityStream(settings, cfg.stream_workers)), settings
 
 
-PCA_INIT_MAPS = 8000  # training maps the linear path's principal components are fitted on
-
-
 def _init_basis(net, corpus, train_rows, mask, seed: int) -> None:
-    """The linear path from a PCA of (up to PCA_INIT_MAPS of) the training maps: the untrained SDVAE is PCA-K."""
-    from .baselines import PCABaseline
+    """The linear path from a PCA of (up to CORPUS_PCA_MAPS of) the training maps: the untrained SDVAE is PCA-K."""
+    from .baselines import CORPUS_PCA_MAPS, corpus_pca
     from .net import init_from_pca
 
-    rng = np.random.default_rng(seed)
-    rows = np.sort(rng.permutation(train_rows)[:PCA_INIT_MAPS])
     k = net.config.basis
-    if len(rows) <= k:
-        raise InputFileError(f"a {k}-map basis needs more than {k} training maps, the corpus has {len(rows)}")
+    if min(len(train_rows), CORPUS_PCA_MAPS) <= k:
+        raise InputFileError(f"a {k}-map basis needs more than {k} training maps, the corpus has {len(train_rows)}")
     t = time.perf_counter()
-    pca = PCABaseline.fit(corpus.maps(rows), k, mask, solver="randomized", seed=seed)
-    std = pca.singular_values_mm / math.sqrt(len(rows) - 1)
+    pca, n = corpus_pca(corpus, train_rows, k, mask, seed=seed)
+    std = pca.singular_values_mm / math.sqrt(n - 1)
     init_from_pca(net, pca.mean_mm, pca.components, std, pca.mask if pca.mask is not None else mask)
-    log.info("linear path: PCA-%d of %d training maps in %.1f s", k, len(rows), time.perf_counter() - t)
+    log.info("linear path: PCA-%d of %d training maps in %.1f s", k, n, time.perf_counter() - t)
 
 
 def freeze_linear_path(net) -> None:
