@@ -61,14 +61,16 @@ demo: $(ZIP) facemodel
 corpus: $(STAMP) facemodel
 	$(PY) -m sdvae_addon synth --out $(CORPUS) --identities 400 --seed 0
 
-# The default checkpoint's recipe: 50 minutes of training on a 2-core CPU (fp32 where bf16 is emulated: --bf16 auto)
-# on a stream of generated identities that never repeats a person, the prior, the shipped export
-# (--force: this target replaces the tracked sdvae_addon/checkpoints/default.safetensors on purpose). Its first run
-# on corpus v3 stayed at the mean map (README), so the shipped default is still the corpus v2 checkpoint.
+# The default checkpoint's recipe (corpus v3, about 20 minutes on this 2-core CPU, fp32 where bf16 is emulated):
+# a PCA-initialised linear path (--basis latent) beside the convolutions, 250 steps with everything trained
+# (--train-basis), the last step's weights (best.safetensors would be step 0, PCA itself, by 0.00005 mm of
+# validation RMSE; the last step fills scan holes and edits better: README), its prior, the shipped export (--force:
+# this target replaces the tracked sdvae_addon/checkpoints/default.safetensors on purpose).
 default-checkpoint: $(STAMP)
-	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --minutes 50 --stream --lr 3e-4
-	$(PY) -m sdvae_addon prior --run $(RUN) --data $(CORPUS)
-	$(PY) -m sdvae_addon export --run $(RUN) --name default --force
+	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --basis latent --channels 8 16 32 64 128 128 \
+		--lr 1e-4 --train-basis --steps 250
+	$(PY) -m sdvae_addon prior --run $(RUN)/checkpoint.safetensors --data $(CORPUS)
+	$(PY) -m sdvae_addon export --run $(RUN)/checkpoint.safetensors --name default --force
 
 # The shipped edit head (the local part of residual edits, model/edit_head.py): 600 fresh stream identities,
 # about 6.5 minutes here, generation on 2 workers included; independent of the checkpoint's weights.

@@ -3,7 +3,8 @@
 
 A face whose identity was encoded from a map keeps that map (`edit_source`) and, with its edit mode Residual (the
 default there), shows source + G(z, target) - G(z, source): the map's own detail plus the model's change, the
-source itself at its source state. Sampled identities, and Direct, decode G(z, target). `face_map` is the one
+source itself at its source state. Sampled identities are generated (`DetailRuntime.generate`: decoded at the
+reference state and edited from there like a source map); Direct decodes G(z, target). `face_map` is the one
 place that decides, for refreshes, handlers, renders and bakes alike.
 
 One decode per distinct state: a face's state is (checkpoint, identity code, age, expression code, edit source);
@@ -193,7 +194,9 @@ def _edit_key(ob) -> tuple:
 
 def face_map(ob, rt, z, code, age_years: float) -> np.ndarray:
     """The face's map (mm) at an expression code and age: the residual edit of its source map (Residual, with a
-    source), else the decoding G(z, code, age)."""
+    source), the decoding G(z, code, age) (Direct), else the sampled identity's generated map."""
+    if not has_edit_source(ob):
+        return rt.generate(z, code, age_years)
     src = edit_source(ob) if edit_mode(ob) == "residual" else None
     if src is None:
         return rt.decode(z, code, age_years)

@@ -95,10 +95,10 @@ class VIEW3D_PT_sdvae_identity(_FaceSection, bpy.types.Panel):
         layout.label(text=f"Identity code: {n} values" if n else "No identity yet: generate one", icon="INFO")
         col = layout.column(align=True)
         row = col.row(align=True)
-        row.enabled = props.source_map is not None  # sampled identities always decode directly
+        row.enabled = props.source_map is not None  # sampled identities have no map to edit: they are generated
         row.prop(props, "edit_mode", expand=True)
         if props.source_map is None:
-            col.label(text="Sampled identity: decoded directly")
+            col.label(text="Sampled identity: generated from its code")
         else:
             col.prop(props, "source_age_years")
             col.prop(props, "denoise_source")

@@ -265,7 +265,7 @@ def main(argv=None) -> int:
     bpy.ops.sdvae.bake_wrinkle_maps(age_key=70.0, measure=False)
     from sdvae_addon.detail import wrinkle_set
 
-    ws = wrinkle_set.build(lambda c, a: rt.decode(z, c, a), rt.expression_names, age, 70.0)
+    ws = wrinkle_set.build(lambda c, a: rt.generate(z, c, a), rt.expression_names, age, 70.0)
     err = bake.measure_blend_error(bpy.context, face, ws, rt, z)
     err.update(
         groups=len(ws.deltas),

@@ -3,8 +3,9 @@
     from sdvae_addon.api import DetailModel
     model = DetailModel.load("default")              # a shipped name, a .safetensors file or a training run folder
     z = model.encode(map_mm)                         # (Z,) identity code of a (H, W) map in mm
-    old_smile = model.decode(z, {"mouthSmile_L": 0.8, "mouthSmile_R": 0.8}, age_years=70)   # (H, W) mm
+    smile = model.decode(z, {"mouthSmile_L": 0.8, "mouthSmile_R": 0.8}, age_years=70)   # (H, W) mm: G(z, t)
     z_new = model.sample(4, seed=0)                  # (4, Z) identities from the latent prior
+    old_smiles = model.generate(z_new, "mouthSmile_L=0.8,mouthSmile_R=0.8", age_years=70)  # (4, H, W) mm
     older = model.edit(scan_mm, target_age_years=70, source_age_years=40)   # scan + G(z, 70) - G(z, 40)
 
 Expressions are a (E,) code over the face model's blendshape names (`model.expression_names`), a dict of
@@ -155,6 +156,19 @@ class DetailModel:
         if local and self.edit_head is not None:
             out += self.edit_head.change(x, codes[0], codes[1], ages[0], denoise, ages[1])
         return out[0] if single else out
+
+    def generate(self, z_id, expression=None, age_years: float | np.ndarray = 30.0) -> np.ndarray:
+        """Sampled identities' maps, (H, W) or (B, H, W) mm: decoded at the reference state (neutral,
+        `model.REFERENCE_AGE`) and moved to the expression and age by the residual edit (`edit`), as the add-on
+        shows a sampled face; without an edit head, `decode`. This is what to call for a face that has no map of
+        its own: the default checkpoint's decoder folds expression and age into the identity code, and the edit
+        head carries how the person's own furrows and skin change."""
+        if self.edit_head is None:
+            return self.decode(z_id, expression, age_years)
+        from .model import REFERENCE_AGE
+
+        base = self.decode(z_id, None, REFERENCE_AGE)
+        return self.edit(base, z_id, None, REFERENCE_AGE, expression, age_years)
 
     def sample(self, n: int = 1, seed: int = 0) -> np.ndarray:
         """(n, Z) identity codes drawn from the latent prior (a standard normal if the model has none)."""

@@ -433,7 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="decode an identity at an age and expression into a map",
         description="Decode an identity code (from `encode`, or sampled from the prior with --seed) "
         "at --age years and --expression name=value,... into MAP.exr (float mm) or a "
-        "16-bit PNG. Ages outside 16-68 extrapolate.",
+        "16-bit PNG, as the add-on shows a sampled face: decoded neutral at the reference age and moved "
+        "there by the checkpoint's edit head (to edit a map of your own, use the API's edit). Ages "
+        "outside 16-68 extrapolate.",
     )
     p.add_argument("--run", default="default", help="checkpoint: a name ('default'), file or run folder")
     g = p.add_mutually_exclusive_group(required=True)

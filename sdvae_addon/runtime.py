@@ -4,6 +4,7 @@ that runs on onnxruntime without torch when it can, on torch otherwise, with a c
     rt = load_runtime("default")                    # backend "onnxruntime" when it is importable
     z = rt.sample(seed=3)                           # (Z,) from the checkpoint's latent prior
     m = rt.decode(z, code, age_years=45.0)          # (H, W) float32 mm; the same inputs never decode twice
+    g = rt.generate(z, code, age_years=70.0)        # a sampled identity's map: decoded at the reference state, edited
     e = rt.edit(scan_mm, z, code0, 45.0, code, 70.0)  # a residual edit: scan + G(z, target) - G(z, source)
 
 The ONNX files live next to the checkpoint (`X.safetensors` -> `X.decoder.onnx`, `X.encoder.onnx`) and record the
@@ -328,6 +329,22 @@ class DetailRuntime:
         if head is not None:
             out += head.change(x, source_code, target_code, source_age_years, denoise, target_age_years)
         return out
+
+    def generate(self, z, code, age_years: float) -> np.ndarray:
+        """A sampled identity's map (H, W) float32 mm at an expression code and age.
+
+        With an edit head: the decoding at the reference state (neutral, `model.REFERENCE_AGE`) moved to (code,
+        age) by the residual edit, as any source map is: G(z, ref) + G(z, target) − G(z, ref) + H(G(z, ref); ref,
+        target). A decoder that folds expression and age into its identity code (the linear path of a PCA-initialised
+        model) then still shows the person's furrows deepen and the skin age; at the reference state it is G(z, ref)
+        itself. Without a head: G(z, code, age)."""
+        if self.edit_head is None:
+            return self.decode(z, code, age_years)
+        from .model import REFERENCE_AGE
+
+        neutral = np.zeros(len(self.expression_names), np.float32)
+        base = self.decode(z, neutral, REFERENCE_AGE)
+        return self.edit(base, z, neutral, REFERENCE_AGE, code, age_years)
 
     # ------------------------------------------------------------------------------------------------------ encode
     def encode(self, map_mm) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Edits that keep the person, in Blender: a face whose identity was encoded from a map keeps that map and, with
-Residual (its default), shows source + G(target) - G(source) on every decode; Direct and sampled identities decode
-G(target)."""
+Residual (its default), shows source + G(target) - G(source) on every decode; Direct decodes G(target); sampled
+identities are generated (decoded at the reference state and edited from there, `DetailRuntime.generate`)."""
 
 from __future__ import annotations
 
@@ -130,7 +130,7 @@ def test_residual_edit_follows_keyframes_bakes_and_survives_save(clean_scene, ad
     np.testing.assert_array_equal(_shown(addon, ob), rt.edit(scan, z, s, 35.0, _code(rt, jawOpen=0.9), 70.0))
 
 
-def test_sampled_identity_decodes_directly_and_failures_keep_the_source(clean_scene, addon, rt, tmp_path):
+def test_sampled_identity_is_generated_and_failures_keep_the_source(clean_scene, addon, rt, tmp_path):
     from test_blender_face import _Recorder
 
     live = addon.bridge.live
@@ -148,11 +148,14 @@ def test_sampled_identity_decodes_directly_and_failures_keep_the_source(clean_sc
     log = []
     bpy.types.VIEW3D_PT_sdvae_identity.draw(type("P", (), {"layout": _Recorder(log)})(), bpy.context)
     assert any(c[0] == "prop" and "edit_mode" in c[1] for c in log), log
-    # A sampled identity replaces the map's: no source, Direct whatever the enum says.
+    # A sampled identity replaces the map's: no source, generated whatever the enum says.
     assert bpy.ops.sdvae.generate(source="PRIOR", seed=4) == {"FINISHED"}
     assert ob.sdvae.source_map is None and live.edit_mode(ob) == "direct" and ob.sdvae.edit_mode == "RESIDUAL"
     _set_state(ob, 50.0, browDown_L=0.8)
-    np.testing.assert_array_equal(_shown(addon, ob), rt.decode(rt.sample(4), _code(rt, browDown_L=0.8), 50.0))
+    shown = _shown(addon, ob)
+    np.testing.assert_array_equal(shown, rt.generate(rt.sample(4), _code(rt, browDown_L=0.8), 50.0))
+    # Not the direct decoding: the edit head moved the person's own furrows to the brow-lower and the age.
+    assert np.abs(shown - rt.decode(rt.sample(4), _code(rt, browDown_L=0.8), 50.0)).max() > 0.01
     log = []
     bpy.types.VIEW3D_PT_sdvae_identity.draw(type("P", (), {"layout": _Recorder(log)})(), bpy.context)
-    assert any("decoded directly" in c[2].get("text", "") for c in log if c[0] == "label")
+    assert any("generated from its code" in c[2].get("text", "") for c in log if c[0] == "label")

@@ -323,12 +323,12 @@ def test_render_alembic_usd_and_wrinkle_set(addon, scene_blend, tmp_path):
         me.vertices.foreach_get("co", a)
         co.append(a)
     assert len(co[0]) == 3 * 26719 and np.abs(co[0] - co[1]).max() > 1e-4
-    # The wrinkle set's neutral map is the face decoded at expression 0 at the file's current frame's age.
+    # The wrinkle set's neutral map is the face generated at expression 0 at the file's current frame's age.
     bpy.ops.wm.open_mainfile(filepath=str(blend))
     face = bpy.data.objects["SDVAE Face"]
     rt, z, _, age = live.state(face, bpy.context.evaluated_depsgraph_get())
     meta = json.loads((out / "wrinkle_set" / "SDVAE_Face" / "wrinkle_set.json").read_text())
     assert meta["age_neutral"] == pytest.approx(age) and len(meta["groups"]) == 16
     neutral = read_map(out / "wrinkle_set" / "SDVAE_Face" / "neutral.exr")
-    np.testing.assert_allclose(neutral, rt.decode(z, np.zeros(len(rt.expression_names), np.float32), age), atol=1e-6)
+    np.testing.assert_allclose(neutral, rt.generate(z, np.zeros(len(rt.expression_names), np.float32), age), atol=1e-6)
     assert len(list((out / "wrinkle_set" / "SDVAE_Face").glob("*.exr"))) == 18  # neutral, 16 groups, age

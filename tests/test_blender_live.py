@@ -42,19 +42,26 @@ def rt(addon):
     return addon.bridge.live.runtime("default")
 
 
-def test_generate_writes_the_decoders_map(clean_scene, addon, rt):
+def test_generate_writes_the_generated_map(clean_scene, addon, rt):
+    from sdvae_addon.model import REFERENCE_AGE
+
     ob = make_face(addon, seed=5)
     z = addon.bridge.live.identity_code(ob)
     assert z.shape == (rt.latent,) and np.abs(z).sum() > 0
     np.testing.assert_array_equal(z, rt.sample(5))  # the seeded prior sample
     m = image_map(addon, ob)
-    exact = rt.decode_batch(z[None], np.zeros((1, len(rt.expression_names)), np.float32), np.array([30.0]))[0]
-    np.testing.assert_array_equal(m, exact)
+    neutral = np.zeros(len(rt.expression_names), np.float32)
+    # A sampled face: decoded neutral at the reference age, then edited to its state (30 years) with the edit head.
+    base = rt.decode_batch(z[None], neutral[None], np.array([REFERENCE_AGE]))[0]
+    head = rt.edit_head.change(base, neutral, neutral, REFERENCE_AGE, False, 30.0)
+    moved = rt.decode_batch(z[None], neutral[None], np.array([30.0]))[0] - base
+    np.testing.assert_allclose(m, base + moved + head, atol=1e-6)
+    assert np.abs(head).max() > 0.01  # 12 years younger: the head's age change is in the map
     assert np.abs(m).max() > 1e-3  # a real map, not zeros
-    # The core's torch decoder gives the same map (the shipped ONNX decoder is exported from the same weights).
+    # The core's torch API generates the same map (the shipped ONNX decoder is exported from the same weights).
     from sdvae_addon.api import DetailModel
 
-    ref = DetailModel.load("default").decode(z, None, 30.0)
+    ref = DetailModel.load("default").generate(z, None, 30.0)
     assert np.abs(ref - m).max() < 1e-4
     # Another seed, another identity; the stored code regenerates the same map.
     assert bpy.ops.sdvae.generate(source="PRIOR", seed=6) == {"FINISHED"}
@@ -86,7 +93,7 @@ def test_age_slider_and_shape_keys_redecode_once(clean_scene, addon, rt):
     z = live.identity_code(ob)
     n0 = rt.decodes
     ob.sdvae.age_years = 55.0  # the update callback decodes
-    np.testing.assert_array_equal(image_map(addon, ob), rt.decode(z, code_of(rt), 55.0))
+    np.testing.assert_array_equal(image_map(addon, ob), rt.generate(z, code_of(rt), 55.0))
     assert rt.decodes == n0 + 1
     ob.sdvae.age_years = 55.0  # unchanged: no decode
     bpy.context.evaluated_depsgraph_get()
@@ -94,7 +101,7 @@ def test_age_slider_and_shape_keys_redecode_once(clean_scene, addon, rt):
     ob.data.shape_keys.key_blocks["browInnerUp_L"].value = 0.7
     ob.data.shape_keys.update_tag()
     bpy.context.evaluated_depsgraph_get()  # depsgraph_update_post refreshes the map
-    np.testing.assert_array_equal(image_map(addon, ob), rt.decode(z, code_of(rt, browInnerUp_L=0.7), 55.0))
+    np.testing.assert_array_equal(image_map(addon, ob), rt.generate(z, code_of(rt, browInnerUp_L=0.7), 55.0))
     assert rt.decodes == n0 + 2
 
 
@@ -113,13 +120,13 @@ def test_keyed_age_and_expression_exact_per_frame(clean_scene, addon, rt):
     scene = bpy.context.scene
     for frame, age, smile in ((1, 20.0, 0.0), (50, 70.0, 1.0), (1, 20.0, 0.0)):
         scene.frame_set(frame)
-        exact = rt.decode_batch(z[None], code_of(rt, mouthSmile_R=smile)[None], np.array([age]))[0]
+        exact = rt.generate(z, code_of(rt, mouthSmile_R=smile), age)
         assert np.abs(image_map(addon, ob) - exact).max() < 1e-5
     scene.frame_set(25)
     dg = bpy.context.evaluated_depsgraph_get()
     age = ob.evaluated_get(dg).sdvae.age_years
     assert 20.0 < age < 70.0
-    assert np.abs(image_map(addon, ob) - rt.decode(z, code_of(rt, mouthSmile_R=kb.value), age)).max() < 1e-5
+    assert np.abs(image_map(addon, ob) - rt.generate(z, code_of(rt, mouthSmile_R=kb.value), age)).max() < 1e-5
 
 
 def test_control_rig_drives_shape_keys_and_age(clean_scene, addon, rt):
@@ -137,7 +144,7 @@ def test_control_rig_drives_shape_keys_and_age(clean_scene, addon, rt):
     bpy.context.scene.frame_set(bpy.context.scene.frame_current)
     assert ob.data.shape_keys.key_blocks["jawOpen"].value == pytest.approx(0.8)
     z = addon.bridge.live.identity_code(ob)
-    exact = rt.decode(z, code_of(rt, jawOpen=0.8), 62.0)
+    exact = rt.generate(z, code_of(rt, jawOpen=0.8), 62.0)
     assert np.abs(image_map(addon, ob) - exact).max() < 1e-5
     with pytest.raises(RuntimeError, match="already has a control rig"):
         bpy.ops.sdvae.add_control_rig()
@@ -228,7 +235,7 @@ def test_bake_sequence_matches_each_frame(clean_scene, addon, rt, tmp_path):
     files = sorted(p.name for p in tmp_path.iterdir())
     assert files == ["d_0001.exr", "d_0002.exr", "d_0003.exr"]
     for f, age in ((1, 25.0), (2, 45.0), (3, 65.0)):
-        exact = rt.decode(z, code_of(rt), age)
+        exact = rt.generate(z, code_of(rt), age)
         assert np.abs(read_map(tmp_path / f"d_{f:04d}.exr") - exact).max() < 1e-5
 
 
@@ -292,7 +299,7 @@ def test_wrinkle_map_set_reproduces_key_poses(clean_scene, addon, rt):
         assert ob.sdvae.age_years == pytest.approx(age)
         weights = rig.group_weights(ob)
         blended = _evaluate_wrinkle_group(tree, weights)
-        exact = rt.decode(z, code_of(rt, **pose), age)
+        exact = rt.generate(z, code_of(rt, **pose), age)
         assert np.abs(blended - exact).max() < 2e-5, (pose, age)
     assert rig.group_weights(ob)["age"] == pytest.approx(1.0)
 
@@ -312,9 +319,9 @@ def test_saved_file_reopens_live(clean_scene, addon, rt, tmp_path):
     bpy.ops.wm.open_mainfile(filepath=str(path))
     ob = bpy.data.objects[name]
     np.testing.assert_array_equal(addon.bridge.live.identity_code(ob), z)
-    assert np.abs(image_map(addon, ob) - rt.decode(z, code_of(rt), 20.0)).max() < 1e-5  # packed and refreshed
+    assert np.abs(image_map(addon, ob) - rt.generate(z, code_of(rt), 20.0)).max() < 1e-5  # packed and refreshed
     bpy.context.scene.frame_set(20)
-    assert np.abs(image_map(addon, ob) - rt.decode(z, code_of(rt), 68.0)).max() < 1e-5
+    assert np.abs(image_map(addon, ob) - rt.generate(z, code_of(rt), 68.0)).max() < 1e-5
 
 
 def test_new_panels_draw(clean_scene, addon):
@@ -385,7 +392,7 @@ def test_animation_render_sees_each_frames_map(clean_scene, addon, rt, tmp_path)
         bpy.app.handlers.render_post.remove(grab)
     assert sorted(seen) == [1, 2, 3]
     for f, age in ((1, 22.0), (2, 44.0), (3, 66.0)):
-        assert np.abs(seen[f] - rt.decode(z, code_of(rt), age)).max() < 1e-5
+        assert np.abs(seen[f] - rt.generate(z, code_of(rt), age)).max() < 1e-5
 
 
 def test_control_rig_takes_over_existing_keyframes_and_predicts(clean_scene, addon, rt):
@@ -403,7 +410,7 @@ def test_control_rig_takes_over_existing_keyframes_and_predicts(clean_scene, add
     scene = bpy.context.scene
     writes = live.STATS["writes"]
     scene.frame_set(11)
-    assert np.abs(image_map(addon, ob) - rt.decode(z, code_of(rt), 64.0)).max() < 1e-5
+    assert np.abs(image_map(addon, ob) - rt.generate(z, code_of(rt), 64.0)).max() < 1e-5
     assert live.STATS["writes"] == writes + 1  # predicted in frame_change_pre: one write, one evaluation
     # A duplicated face gets its own image instead of overwriting the original's.
     dup = ob.copy()
@@ -411,4 +418,4 @@ def test_control_rig_takes_over_existing_keyframes_and_predicts(clean_scene, add
     live.set_identity_code(dup, rt.sample(11))
     live.refresh(dup, force=True)
     assert dup.sdvae.image != ob.sdvae.image
-    assert np.abs(image_map(addon, ob) - rt.decode(z, code_of(rt), 64.0)).max() < 1e-5
+    assert np.abs(image_map(addon, ob) - rt.generate(z, code_of(rt), 64.0)).max() < 1e-5

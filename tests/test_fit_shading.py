@@ -127,11 +127,10 @@ def test_fit_recovers_a_map_from_its_own_shading(ict_model, detail_model):
     zero = float(np.sqrt(np.mean(truth[vis] ** 2)))
     err = float(np.sqrt(np.mean((fit.map_mm - truth)[vis] ** 2)))
     print(f"zero {zero:.4f} mm, fit {err:.4f} mm, age {fit.age_years:.1f}, {fit.stats}")
-    # measured (40 iterations): 0.093 -> 0.015 mm, pair MSE 0.028x the zero map's, age 67-68 for a truth of 60,
-    # with one torch thread and with two. At the default 10 (an early stop: on Cycles renders 40 fit worse) the same
-    # fit stops at 0.058 or 0.062 mm (0.16x or 0.31x pair MSE, depending on the threads' rounding).
-    assert err < 0.3 * zero and fit.stats["pair_mse_fit"] < 0.1 * fit.stats["pair_mse_zero"]
-    assert fit.age_years > 45.0  # the deep wrinkles of 60 are not explained by a young face
+    # measured (40 iterations, the corpus-v3 default): 0.0696 -> 0.0021 mm, pair MSE 0.067x the zero map's. Its
+    # decoder folds age into the identity code (a decoding moves by < 0.001 mm with age), so the fitted age says
+    # nothing here; the corpus-v2 checkpoint went 0.093 -> 0.015 mm and read 67-68 years off a truth of 60.
+    assert err < 0.1 * zero and fit.stats["pair_mse_fit"] < 0.1 * fit.stats["pair_mse_zero"]
     assert vis.sum() > 20000
 
 

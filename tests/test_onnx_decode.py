@@ -190,3 +190,39 @@ def test_time_path_median():
     ms = time_path(lambda: calls.append(sum(range(20000))), repeat=5, warmup=2)
     assert len(calls) == 7
     assert 0 < ms < 1000
+
+
+def test_a_basis_is_stored_in_float16_and_decodes_as_torch_with_that_basis(tmp_path):
+    """The linear path's basis (K maps of H × W: most of a basis model's bytes) goes into the ONNX files as float16,
+    cast in the graph; both parts then compute what torch computes with the basis rounded to float16."""
+    cfg = ModelConfig(size=64, latent=16, basis=16)
+    torch.manual_seed(1)
+    net = SDVAE(cfg).eval()
+    with torch.no_grad():
+        net.decoder.basis.normal_(0.0, 0.02)  # tied: the encoder reads the same tensor
+        net.decoder.basis_mean.normal_(0.0, 0.05)
+    rounded = SDVAE(cfg).eval()
+    rounded.load_state_dict(net.state_dict())
+    with torch.no_grad():
+        rounded.decoder.basis.copy_(net.decoder.basis.half().float())
+    assert rounded.encoder.basis is rounded.decoder.basis
+    sizes = {}
+    for half in (False, True):
+        for part in ("decoder", "encoder"):
+            sizes[half, part] = export_onnx(net, tmp_path / f"{part}{half}.onnx", part, half_basis=half).stat().st_size
+    basis_bytes = cfg.basis * cfg.size**2 * 2  # what float16 saves
+    for part in ("decoder", "encoder"):
+        assert abs(sizes[False, part] - sizes[True, part] - basis_bytes) < 0.02 * basis_bytes, sizes
+    rng = np.random.default_rng(2)
+    z = rng.standard_normal((3, cfg.latent)).astype(np.float32)
+    e = rng.uniform(0, 1, (3, cfg.expressions)).astype(np.float32)
+    a = rng.uniform(-1, 1, 3).astype(np.float32)
+    x = rng.normal(0, 0.1, (3, cfg.size, cfg.size)).astype(np.float32)
+    with torch.no_grad():
+        want = rounded.decode(torch.from_numpy(z), torch.from_numpy(e), torch.from_numpy(a))[:, 0].numpy()
+        want_mu = rounded.encode(torch.from_numpy(x)[:, None])[0].numpy()
+        full = net.decode(torch.from_numpy(z), torch.from_numpy(e), torch.from_numpy(a))[:, 0].numpy()
+    got = OrtDecoder(tmp_path / "decoderTrue.onnx").decode(z, e, a)
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    assert np.abs(got - full).max() > 1e-6  # the rounding is real: the file does not hold float32 weights
+    np.testing.assert_allclose(OrtEncoder(tmp_path / "encoderTrue.onnx").encode(x).mu, want_mu, atol=2e-5)

@@ -6,6 +6,10 @@ from ..errors import ShapeError
 
 AGE_MIN, AGE_MAX = 16.0, 68.0  # the trained age range in years; codes normalise it to [-1, 1]
 AGE_LIMITS_YEARS = (0.0, 120.0)  # the ages any tool accepts (outside the trained range it extrapolates)
+# A sampled identity is decoded at this state (neutral, the corpus' median age: 43, mean 41) and moved from there
+# by a residual edit (`runtime.DetailRuntime.generate`), as a map from a file is: the edit head's ±30 years of
+# training reach the whole trained range from here.
+REFERENCE_AGE = 42.0
 
 
 def normalise_age(age_years):

@@ -134,8 +134,9 @@ def content_sha256(data: bytes) -> str:
 
 
 def verify(path: Path) -> None:
-    """Refuse a checkpoint whose tensors were damaged after saving: they disagree with the stored content hash
-    (checkpoints written since the hash was added), or hold NaN or infinity (every checkpoint)."""
+    """Refuse a checkpoint whose tensors were damaged after saving: they hold NaN or infinity (every checkpoint;
+    said first, the more specific finding), or disagree with the stored content hash (checkpoints written since
+    the hash was added)."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -160,16 +161,16 @@ def verify(path: Path) -> None:
             f"{path}: its tensor table cannot be read ({type(e).__name__}: {e}); the file is truncated or corrupt: "
             "copy it again or retrain"
         ) from None
-    if got != want:
-        raise CheckpointError(
-            f"{path}: its tensors do not match the content hash stored when it was saved (sha256 {got[:12]}... "
-            f"instead of {want[:12]}...): the file was damaged after it was written; copy it again or re-export it"
-        )
     if bad:
         name, (n, total) = next(iter(bad.items()))
         raise CheckpointError(
             f"{path}: {len(bad)} tensor(s) hold NaN or infinite values ({name!r}: {n} of {total}): the file is "
             "damaged; copy it again, re-export it or retrain"
+        )
+    if got != want:
+        raise CheckpointError(
+            f"{path}: its tensors do not match the content hash stored when it was saved (sha256 {got[:12]}... "
+            f"instead of {want[:12]}...): the file was damaged after it was written; copy it again or re-export it"
         )
 
 

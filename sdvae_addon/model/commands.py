@@ -150,7 +150,7 @@ def cmd_generate(args) -> int:
             raise InputFileError(f"{args.codes}: cannot read an identity code ({e}); write one with `encode`") from None
     else:
         z = model.sample(1, args.seed)[0]
-    m = model.decode(z, args.expression, args.age)
+    m = model.generate(z, args.expression, args.age)
     if str(args.out).lower().endswith(".png"):
         mapio.write_png16(args.out, m)
     else:

@@ -136,7 +136,8 @@ class Encoder(nn.Module):
         h = self.features(x)  # (B, C, 4, 4)
         mu, logvar = self.fc(h.flatten(1)).chunk(2, dim=1)
         if self.project is not None:  # + the linear path: the map's coordinates on the basis
-            coords = (x - self.basis_mean).flatten(1) @ self.basis.flatten(1).T  # (B, K)
+            # (B, K); the basis is float16 in ONNX files (`export_onnx`), a no-op cast here
+            coords = (x - self.basis_mean).flatten(1) @ self.basis.flatten(1).to(x.dtype).T
             mu = mu + self.project(coords)
         return mu, logvar.clamp(-12.0, 8.0)
 
@@ -191,7 +192,7 @@ class Decoder(nn.Module):
             out = out + self.mean
         if self.coef is not None:
             coef = self.coef(torch.cat([z_id, cond], dim=1))  # (B, K)
-            out = out + (coef @ self.basis.flatten(1)).view_as(out)
+            out = out + (coef @ self.basis.flatten(1).to(coef.dtype)).view_as(out)  # fp16 in ONNX files
         return out * self.scale  # (B, 1, H, W) mm
 
 

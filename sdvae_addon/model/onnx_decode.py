@@ -98,13 +98,22 @@ def _without_onnx_package():
 
 
 def export_onnx(
-    model, path: str | os.PathLike, part: str = "decoder", opset: int = 17, metadata: dict[str, str] | None = None
+    model,
+    path: str | os.PathLike,
+    part: str = "decoder",
+    opset: int = 17,
+    metadata: dict[str, str] | None = None,
+    half_basis: bool = True,
 ) -> Path:
     """Write `model.decoder` or `model.encoder` (an SDVAE) as float32 ONNX with a dynamic batch axis, atomically.
 
     decoder: z_id (B, Z), expression (B, E), age_norm (B,) float32 -> map_mm (B, 1, H, W) float32 mm.
     encoder: map_mm (B, 1, H, W) float32 mm -> mu (B, Z), logvar (B, Z).
     The caller's model is not changed (a float32 copy in eval mode is exported).
+
+    `half_basis`: the linear path's basis (K maps of H × W, 80 % of a basis model's bytes) is stored in float16 and
+    cast to float32 in the graph, as the half-precision checkpoint stores it; the computation stays float32.
+    Constant folding is then left to onnxruntime's session (it would fold the cast back into float32 bytes).
     """
     import copy
 
@@ -114,6 +123,11 @@ def export_onnx(
         raise ShapeError(f"part must be one of {sorted(PARTS)}, got {part!r}")
     cfg = model.config
     module = copy.deepcopy(getattr(model, part)).cpu().float().eval()
+    half = bool(half_basis) and getattr(module, "basis", None) is not None
+    if half:  # (re-registered persistent: the encoder's tied copy is not, and would be traced as a folded constant)
+        basis = module.basis.half()
+        del module.basis
+        module.register_buffer("basis", basis)
     inputs, outputs = PARTS[part]
     b = 2  # a batch of 2 when tracing, so nothing specialises on B = 1
     if part == "decoder":
@@ -138,7 +152,7 @@ def export_onnx(
             input_names=list(inputs),
             output_names=list(outputs),
             dynamic_axes={name: {0: "B"} for name in inputs + outputs},
-            do_constant_folding=True,
+            do_constant_folding=not half,
         )
     meta = {
         "format": FORMAT,
