@@ -175,6 +175,18 @@ def test_residual_edits_add_the_head_beside_a_checkpoint(tmp_path):
     np.testing.assert_allclose(
         api - model.edit(x, z, table[0], 40.0, table[1], 40.0, local=False), with_head - plain, atol=1e-4
     )
+    # A sampled identity is generated: decoded at the reference state, moved by the edit with the head.
+    from sdvae_addon.model import REFERENCE_AGE
+
+    ref = rt.decode(z, table[0], REFERENCE_AGE)
+    np.testing.assert_array_equal(rt.generate(z, table[0], REFERENCE_AGE), ref)  # the reference state itself
+    gen = rt.generate(z, table[2], 60.0)
+    want = rt.decode(z, table[2], 60.0) + head.change(ref, table[0], table[2], REFERENCE_AGE, False, 60.0)
+    np.testing.assert_allclose(gen, want, atol=1e-6)
+    assert np.abs(gen - rt.decode(z, table[2], 60.0)).max() > 1e-4  # not the direct decoding
+    np.testing.assert_allclose(model.generate(z, table[2], 60.0), gen, atol=1e-4)
+    both = model.generate(np.stack([z, z]), table[2], 60.0)  # batched
+    assert both.shape == (2, info.size, info.size) and np.abs(both[1] - gen).max() < 1e-4
 
 
 def test_age_part_learns_a_person_deepening_with_age():

@@ -46,6 +46,9 @@ SOURCE_TOLERANCE_MM = 1e-3  # the corpus map is the source when it is this close
 METHODS = ("unchanged", "zero", "mean map", "mean delta", "direct", "residual")
 HEAD_METHOD = "residual + head"  # scored when the codec has an edit head (`edit_head.py`)
 DENOISE_METHOD = "residual + head, denoised"  # the same with the head's denoising (for scans and fits)
+# What a sampled face shows (`DetailRuntime.generate`): the identity decoded at the reference state, moved to the
+# target by the residual edit with the head. No source map enters, so it is scored against "direct".
+GENERATED_METHOD = "generated"
 KINDS = ("expression", "older", "younger", "from expression")
 
 
@@ -259,7 +262,7 @@ def edit_scores(
     n_expr = len(corpus.expression_names)
     weights = band_weights(corpus.size, band_texels)
     head = getattr(codec, "head", None)
-    methods = (*METHODS, HEAD_METHOD, DENOISE_METHOD) if head is not None else METHODS
+    methods = (*METHODS, HEAD_METHOD, DENOISE_METHOD, GENERATED_METHOD) if head is not None else METHODS
     kinds = {k: _Scores(methods) for k in KINDS}
     per_expr = {e: {m: 0.0 for m in methods} | {"true_change": 0.0, "texels": 0} for e in range(n_expr)}
     recon_sse, recon_texels = 0.0, 0
@@ -324,6 +327,7 @@ def edit_scores(
             for name, denoise in ((HEAD_METHOD, False), (DENOISE_METHOD, True)):
                 change = head.change(sources, codes[neutral], t_codes, ages, denoise, t_ages)
                 preds[name] = preds["residual"] + change
+            preds[GENERATED_METHOD] = _generated(codec, head, z, g, codes[neutral], t_codes, t_ages)
         preds = {k: np.broadcast_to(v, truth.shape) for k, v in preds.items()}
         expr = [e for e in range(n_expr) if e != neutral]
         for kind, sel, delta_age in (
@@ -343,7 +347,8 @@ def edit_scores(
         p = expr[position % len(expr)]
         others = [e for e in range(n_expr) if e != p]
         xp = gen.render(person, codes[p], age, capture=None if source_kind == "expected" else p)
-        gp = codec.decode(np.repeat(codec.encode(xp[None]), len(others) + 1, 0), codes[[p] + others],
+        zp = codec.encode(xp[None])[0]
+        gp = codec.decode(np.repeat(zp[None], len(others) + 1, 0), codes[[p] + others],
                           np.full(len(others) + 1, age, np.float32))  # fmt: skip
         from_p = {
             "unchanged": xp,
@@ -357,6 +362,7 @@ def edit_scores(
             sources, ages = np.repeat(xp[None], len(others), 0), np.full(len(others), age, np.float32)
             for name, denoise in ((HEAD_METHOD, False), (DENOISE_METHOD, True)):
                 from_p[name] = from_p["residual"] + head.change(sources, codes[p], codes[others], ages, denoise)
+            from_p[GENERATED_METHOD] = _generated(codec, head, zp, gp[1:], codes[neutral], codes[others], ages)
         from_p = {k: np.broadcast_to(v, (len(others), *xp.shape)) for k, v in from_p.items()}
         kinds["from expression"].add(from_p, truth[others], xp, mask, weights)
         recon_sse += float(np.square(g[neutral][mask] - truth[neutral][mask].astype(np.float64)).sum())
@@ -393,6 +399,18 @@ def edit_scores(
             "identity_signal": float(np.sqrt(swap["signal"] / swap["truth"])) if swap["truth"] else None,
         },
     }
+
+
+def _generated(codec, head, z, decoded_targets, neutral_code, target_codes, target_ages) -> np.ndarray:
+    """(T, H, W) what `DetailRuntime.generate` shows for identity code z at the targets: G(z, t) + H(G(z, ref);
+    ref -> t), with `decoded_targets` = G(z, t) decoded already."""
+    from . import REFERENCE_AGE
+
+    ref = codec.decode(z[None], neutral_code[None], np.array([REFERENCE_AGE], np.float32))[0]
+    n = len(decoded_targets)
+    sources = np.repeat(ref[None], n, 0)
+    change = head.change(sources, neutral_code, target_codes, np.full(n, REFERENCE_AGE, np.float32), False, target_ages)
+    return decoded_targets + change
 
 
 def spread(maps: np.ndarray, mask: np.ndarray) -> float:
@@ -500,7 +518,7 @@ def markdown(edits: dict | None, disentangle: dict | None = None) -> str:
                 ]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
         cols = ("true_change", "unchanged", "mean delta", "direct", "residual")
-        cols += (HEAD_METHOD, DENOISE_METHOD) if HEAD_METHOD in next(iter(per.values())) else ()
+        cols += tuple(m for m in (HEAD_METHOD, DENOISE_METHOD, GENERATED_METHOD) if m in next(iter(per.values())))
         lines += ["", "| RMSE per expression (mm) | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
         for name, v in per.items():
             lines.append(f"| {name} | " + " | ".join(f"{v[c]:.4f}" for c in cols) + " |")
