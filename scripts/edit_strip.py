@@ -3,7 +3,9 @@
     python scripts/edit_strip.py --run default --data data/corpus --out docs/images/edit_strip.png [--identity N]
 
 Columns: the neutral capture (the source a user has), then edits to expressions and ages. Rows: the truth (the
-generator's expected map at that state), the direct decode G(z, target), the residual edit x + G(z, t) − G(z, s)
+generator's expected map at that state), the direct decode G(z, target), what a sampled face with the source's code
+shows (generated: `DetailModel.generate`, decoded neutral at the reference age and moved by the edit head), the
+residual edit x + G(z, t) − G(z, s)
 (without the edit head), with the checkpoint's edit head if it has one (and the same denoised),
 and leaving the map unchanged. Maps in grey, ±0.15 mm, forehead up, cropped to the face.
 """
@@ -60,7 +62,7 @@ def main(argv=None) -> int:
     direct = model.decode(zz, t_codes, t_ages)
     n = len(states)
     sources, s_codes, s_ages = np.repeat(source[None], n, 0), codes[[0] * n], np.full(n, age, np.float32)
-    grid = [("truth", truth), ("direct", list(direct))]
+    grid = [("truth", truth), ("direct", list(direct)), ("generated", list(model.generate(zz, t_codes, t_ages)))]
     grid.append(("residual", list(model.edit(sources, zz, s_codes, s_ages, t_codes, t_ages, "residual", local=False))))
     if model.edit_head is not None:  # the checkpoint's edit head: the person's own detail moved, and denoised
         for label, denoise in (("+ head", False), ("denoised", True)):
