@@ -61,7 +61,8 @@ demo: $(ZIP) facemodel
 corpus: $(STAMP) facemodel
 	$(PY) -m sdvae_addon synth --out $(CORPUS) --identities 400 --seed 0
 
-# The default checkpoint's recipe (corpus v3, about 20 minutes on this 2-core CPU, fp32 where bf16 is emulated):
+# The default checkpoint's recipe (corpus v3; 4.4 minutes on a quiet 2-core AMD EPYC, fp32 where bf16 is emulated;
+# it reproduced the shipped file's tensors bit for bit there):
 # a PCA-initialised linear path (--basis latent) beside the convolutions, 250 steps with everything trained
 # (--train-basis), the last step's weights (best.safetensors would be step 0, PCA itself, by 0.00005 mm of
 # validation RMSE; the last step fills scan holes and edits better: README), its prior, the shipped export (--force:
