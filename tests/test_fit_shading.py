@@ -111,13 +111,13 @@ def test_pairs_are_visible_only(ict_model):
 
 
 def test_fit_recovers_a_map_from_its_own_shading(ict_model, detail_model):
-    """Shading of a decoded map of a sampled identity, by the same model plus noise: eq. 15 with SDVAE brings the
-    map error in the visible texels well below the zero map's."""
+    """Shading of a sampled identity's generated map (what the product shows), by the same model plus noise: eq. 15
+    with SDVAE brings the map error in the visible texels well below the zero map's, and reads the age off it."""
     cam = Camera.for_picture(512, 512)
     v = _posed(ict_model, 15.0, 45.0)
     p = shading.build_problem(ict_model, v, _lighting(ict_model, v, cam), np.full((512, 512, 3), 128, np.uint8), cam)
     expression = np.zeros(53)
-    truth = detail_model.decode(detail_model.sample(1, seed=3)[0], expression, 60.0)
+    truth = detail_model.generate(detail_model.sample(1, seed=3)[0], expression, 60.0)  # a sampled face, as shown
     with torch.no_grad():
         target = shading._Energy(p).rendered(torch.as_tensor(truth)).numpy().astype(np.float64)
     target += np.random.default_rng(0).normal(size=target.shape) * 0.005
@@ -127,10 +127,11 @@ def test_fit_recovers_a_map_from_its_own_shading(ict_model, detail_model):
     zero = float(np.sqrt(np.mean(truth[vis] ** 2)))
     err = float(np.sqrt(np.mean((fit.map_mm - truth)[vis] ** 2)))
     print(f"zero {zero:.4f} mm, fit {err:.4f} mm, age {fit.age_years:.1f}, {fit.stats}")
-    # measured (40 iterations, the corpus-v3 default): 0.0696 -> 0.0021 mm, pair MSE 0.067x the zero map's. Its
-    # decoder folds age into the identity code (a decoding moves by < 0.001 mm with age), so the fitted age says
-    # nothing here; the corpus-v2 checkpoint went 0.093 -> 0.015 mm and read 67-68 years off a truth of 60.
+    # measured (40 iterations, the corpus-v3 default, the generated map fitted): 0.121 -> 0.0044 mm, pair MSE 0.026x
+    # the zero map's, age 63.6 for a truth of 60: its decoder hardly depends on age, the edit head's age part does
+    # (fitting the bare decoding read 42.6, its start). The corpus-v2 checkpoint: 0.093 -> 0.015 mm, 67-68 years.
     assert err < 0.1 * zero and fit.stats["pair_mse_fit"] < 0.1 * fit.stats["pair_mse_zero"]
+    assert 50.0 < fit.age_years < 75.0  # the deep wrinkles of 60 are neither a young face's nor the start's (40)
     assert vis.sum() > 20000
 
 

@@ -1,7 +1,10 @@
 """The detail fit (the paper's E_DR): identity code z, expression code and age of a detail model that explain an
 extracted map where it is valid, under the model's latent prior.
 
-    E = Σ_valid (G(z, c, a) − x)² / (2σ²) − log p(z) + |c − c₀|² / (2σ_c²) + box(c ∈ [0, 1], a ∈ trained range)
+    E = Σ_valid (M(z, c, a) − x)² / (2σ²) − log p(z) + |c − c₀|² / (2σ_c²) + box(c ∈ [0, 1], a ∈ trained range)
+
+M is what the product shows of a code: G(z, c, a) plus, with an edit head beside the checkpoint, the head's change
+of the reference decode G(z, neutral, 42) to c₀ and a (`runtime.DetailRuntime.generate`; `torch_generator`).
 
 divided by the number of valid texels, minimised by LBFGS from the encoder's code of the masked map and the best
 of a few starting ages; c₀ is the large-scale fit's expression. The same energy with a PCA basis and its Gaussian
@@ -33,7 +36,7 @@ class DetailFit:
     z_id: np.ndarray  # (Z,) float32
     expression: np.ndarray  # (E,) float32 in [0, 1]
     age_years: float
-    map_mm: np.ndarray  # (H, W) float32: G(z, c, a)
+    map_mm: np.ndarray  # (H, W) float32: the generated map at (z, c, a) (`model.edit_head.torch_generator`)
     stats: dict
 
 
@@ -54,7 +57,12 @@ def fit_sdvae(
     (E,) is the large-scale expression (the code's prior mean). `start` warm-starts from an earlier round."""
     import torch
 
+    from ..model.edit_head import torch_generator
+
     net, prior = detail_model.net, detail_model.prior
+    # what the product shows of a code (`DetailRuntime.generate`): with an edit head, the reference decode moved to
+    # the state by the head (its expression part at the large-scale expression), so that is what is fitted
+    generate = torch_generator(net, getattr(detail_model, "edit_head", None), np.clip(expression0, 0, 1))
     x = torch.as_tensor(np.where(mask, target_mm, 0.0), dtype=torch.float32)[None, None]
     m = torch.as_tensor(mask, dtype=torch.float32)[None, None]
     count = max(float(m.sum()), 1.0)
@@ -62,7 +70,7 @@ def fit_sdvae(
     inv2s2 = 1.0 / (2 * config.noise_mm**2)
 
     def energy(z, c, a):
-        g = net.decode(z, c, a)
+        g = generate(z, c, a)
         data = (((g - x) ** 2) * m).sum() * inv2s2
         prior_term = -prior.log_prob(z).sum() if prior is not None else 0.5 * (z**2).sum()
         code = ((c - c0) ** 2).sum() / (2 * config.code_sigma**2)

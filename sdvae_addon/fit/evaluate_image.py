@@ -30,8 +30,8 @@ PHOTOS = Path(__file__).resolve().parents[3] / "shared" / "assets" / "photos"
 @dataclasses.dataclass(frozen=True)
 class ImageEvalConfig:
     cases: int = 5
-    sampled_cases: int = 2  # extra cases whose detail is decoded by the model itself (a prior sample): the
-    # pipeline's figure where the truth lies in the model's span, apart from how well the model covers the corpus
+    sampled_cases: int = 2  # extra cases whose detail the model generates itself (a prior sample, `generate`):
+    # the pipeline's figure where the truth lies in the model's span, apart from how well the model covers the corpus
     seed: int = 0
     size_px: int = 512
     samples: int = 24  # Cycles samples per pixel (no denoiser: it would smooth the wrinkles away)
@@ -106,7 +106,8 @@ def make_case(model, corpus, k: int, cfg: ImageEvalConfig, detail_model=None) ->
 
         z = detail_model.sample(1, seed=1000 + k)[0]
         mask = uv_anatomy(model, detail_model.size).face_mask
-        detail = (detail_model.decode(z, code, float(corpus.age[row])) * mask).astype(np.float32)
+        # a sampled face as the product shows it (`DetailModel.generate`), which is what the shading fit fits
+        detail = (detail_model.generate(z, code, float(corpus.age[row])) * mask).astype(np.float32)
     v = np.asarray(model.vertices(identity.astype(np.float32), code.astype(np.float32)), np.float64)
     v_cam = v @ rot.T + t
     cam = Camera.for_picture(cfg.size_px, cfg.size_px)

@@ -251,7 +251,11 @@ def fit_shading_sdvae_frames(problems, detail_model, expressions, age_years: flo
     else:
         z0 = torch.zeros(1, detail_model.latent)
         log_p = lambda z: -0.5 * (z**2).sum()  # noqa: E731
-    terms = [(p, lambda z, a, c=c: net.decode(z, c, a)) for p, c in zip(problems, cs, strict=True)]
+    from ..model.edit_head import torch_generator
+
+    head = getattr(detail_model, "edit_head", None)  # what the product shows of a code: `DetailRuntime.generate`
+    gens = [torch_generator(net, head, c[0].numpy()) for c in cs]
+    terms = [(p, lambda z, a, c=c, g=g: g(z, c, a)) for p, c, g in zip(problems, cs, gens, strict=True)]
     return _fit(terms, z0, log_p, age_years, config)
 
 

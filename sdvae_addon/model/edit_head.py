@@ -189,6 +189,21 @@ class EditHead:
             out[i] += np.einsum("hwf,hwf->hw", f, upsample(k, self.block))
         return out[0] if single else out
 
+    def neutral_kernels(self, target_code) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """The change from a neutral source to the (E,) `target_code` as per-texel kernels on `features` (with the
+        source's age): structure (H, W, F), and the age part's kernels of d and d² (H, W, F each; None without an
+        age part), d the normalised age change. change = Σ_F features · (structure + d·k₁ + d²·k₂), as `change`
+        computes it for a neutral source without denoising; `torch_generator` differentiates through it."""
+        presets = self.presets[self._moving]
+        da = preset_weights(np.asarray(target_code, np.float32)[None], presets)[0]
+        structure = self.weights[self._moving] - self.weights[self.neutral]
+        k = upsample(np.tensordot(da, structure, axes=1), self.block).astype(np.float32)
+        if self.age_weights is None:
+            return k, None, None
+        nf = k.shape[-1]
+        return (k, upsample(self.age_weights[..., :nf], self.block).astype(np.float32),
+                upsample(self.age_weights[..., nf:], self.block).astype(np.float32))  # fmt: skip
+
     # ------------------------------------------------------------------------------------------------- files
     def save(self, path: str | os.PathLike) -> Path:
         from safetensors.numpy import save_file
@@ -277,6 +292,41 @@ def load_beside(checkpoint_path, code_names=None, size=None) -> EditHead | None:
         log.warning("ignoring %s: it moves %d² maps, the model makes %d²", p, head.size, size)
         return None
     return head
+
+
+def torch_generator(net, head: EditHead | None, target_code):
+    """What `DetailRuntime.generate` shows, differentiable (torch) in the identity code and the age, for fits:
+    fn(z (B, Z), c (B, E), age_norm (B,)) → (B, 1, H, W) mm = G(z, c, a) + H(G(z, ref); neutral → target_code,
+    REFERENCE_AGE → a). The head's expression part is that of the fixed (E,) `target_code` (a fit's large-scale
+    expression; its preset weights are a projection, not differentiated), its age part follows a. Both decodings
+    run as one batch. Without a head: `net.decode`."""
+    import torch
+    import torch.nn.functional as F
+
+    from . import REFERENCE_AGE
+
+    if head is None:
+        return net.decode
+    k, k1, k2 = (None if t is None else torch.as_tensor(t) for t in head.neutral_kernels(target_code))
+    ref = float(_age_norm(REFERENCE_AGE))
+    r = head.radius
+
+    def fn(z, c, a):
+        b = z.shape[0]
+        both = net.decode(torch.cat([z, z]), torch.cat([c, torch.zeros_like(c)]),
+                          torch.cat([a.expand(b), torch.full((b,), ref)]))  # fmt: skip
+        g, base = both[:b], both[b:, 0]
+        h, w = base.shape[-2:]
+        nb = F.unfold(F.pad(base[:, None], (r, r, r, r)), 2 * r + 1).transpose(1, 2).reshape(b, h, w, -1)
+        ones = torch.ones(b, h, w, 1)
+        f = torch.cat([nb, nb * ref, ones, ones * ref], -1)  # `features` of the reference decode, at its age
+        kern = k[None]
+        if k1 is not None:
+            d = (a.expand(b) - ref)[:, None, None, None]
+            kern = kern + d * k1 + d * d * k2
+        return g + (f * kern).sum(-1)[:, None]
+
+    return fn
 
 
 # ----------------------------------------------------------------------------------------------------- fitting
