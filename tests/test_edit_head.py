@@ -187,6 +187,18 @@ def test_residual_edits_add_the_head_beside_a_checkpoint(tmp_path):
     np.testing.assert_allclose(model.generate(z, table[2], 60.0), gen, atol=1e-4)
     both = model.generate(np.stack([z, z]), table[2], 60.0)  # batched
     assert both.shape == (2, info.size, info.size) and np.abs(both[1] - gen).max() < 1e-4
+    # The fits' differentiable copy (`torch_generator`) makes the same map, and its age gradient is the head's.
+    import torch
+
+    from sdvae_addon.model import normalise_age
+
+    fn = eh.torch_generator(model.net, model.edit_head, table[2])
+    a = torch.tensor([float(normalise_age(np.float32(60.0)))], requires_grad=True)
+    out = fn(torch.from_numpy(z[None]), torch.from_numpy(table[2][None]), a)
+    np.testing.assert_allclose(out[0, 0].detach().numpy(), model.generate(z, table[2], 60.0), atol=1e-5)
+    out.sum().backward()
+    assert a.grad is not None and np.isfinite(float(a.grad))
+    assert eh.torch_generator(model.net, None, table[2]) == model.net.decode  # no head: the decoding itself
 
 
 def test_age_part_learns_a_person_deepening_with_age():
