@@ -35,6 +35,7 @@ Numpy only (the runtime imports it in stock Blender); fitting draws identities t
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -140,6 +141,18 @@ class EditHead:
     def _moving(self) -> np.ndarray:
         return np.array([p for p in range(len(self.presets)) if p != self.neutral])
 
+    @functools.cached_property
+    def _structure(self) -> np.ndarray:
+        """(P, L, L, F) each moving preset's structural change: its weights less the neutral preset's (computed once:
+        live details ask for it every frame)."""
+        return self.weights[self._moving] - self.weights[self.neutral]
+
+    @property
+    def _age_kernels(self) -> tuple[np.ndarray, np.ndarray]:
+        """(L, L, F) twice: the age part's weights of the normalised age change d and of d²."""
+        nf = self.weights.shape[-1]
+        return self.age_weights[..., :nf], self.age_weights[..., nf:]
+
     def change(
         self, maps_mm, source_codes, target_codes, age_years, denoise: bool = False, target_age_years=None
     ) -> np.ndarray:
@@ -164,7 +177,6 @@ class EditHead:
         presets = self.presets[moving]
         a_s = preset_weights(s, presets)
         da = preset_weights(t, presets) - a_s  # (B, P)
-        structure = self.weights[moving] - self.weights[self.neutral]
         out = np.zeros_like(x)
         for i in range(b):
             active, aging = np.abs(da[i]).max() > 1e-6, abs(float(d_age[i])) > 1e-6
@@ -173,7 +185,7 @@ class EditHead:
             f = features(x[i : i + 1], ages[i : i + 1], self.radius)[0]
             k = np.zeros_like(self.weights[0])
             if active:
-                k_struct = np.tensordot(da[i], structure, axes=1)
+                k_struct = np.tensordot(da[i], self._structure, axes=1)
                 if self.return_weights is not None and a_s[i].max() > 1e-6:  # read the structure off the neutral
                     back = np.tensordot(a_s[i], self.return_weights[moving], axes=1)
                     x0 = x[i] + np.einsum("hwf,hwf->hw", f, upsample(back, self.block))
@@ -182,8 +194,8 @@ class EditHead:
                 else:
                     k = k + k_struct
             if aging:
-                nf = k.shape[-1]
-                k = k + d_age[i] * self.age_weights[..., :nf] + d_age[i] ** 2 * self.age_weights[..., nf:]
+                k1, k2 = self._age_kernels
+                k = k + d_age[i] * k1 + d_age[i] ** 2 * k2
             if denoise:
                 k = k + self.weights[self.neutral]
             out[i] += np.einsum("hwf,hwf->hw", f, upsample(k, self.block))
@@ -194,15 +206,12 @@ class EditHead:
         source's age): structure (H, W, F), and the age part's kernels of d and d² (H, W, F each; None without an
         age part), d the normalised age change. change = Σ_F features · (structure + d·k₁ + d²·k₂), as `change`
         computes it for a neutral source without denoising; `torch_generator` differentiates through it."""
-        presets = self.presets[self._moving]
-        da = preset_weights(np.asarray(target_code, np.float32)[None], presets)[0]
-        structure = self.weights[self._moving] - self.weights[self.neutral]
-        k = upsample(np.tensordot(da, structure, axes=1), self.block).astype(np.float32)
+        da = preset_weights(np.asarray(target_code, np.float32)[None], self.presets[self._moving])[0]
+        k = upsample(np.tensordot(da, self._structure, axes=1), self.block).astype(np.float32)
         if self.age_weights is None:
             return k, None, None
-        nf = k.shape[-1]
-        return (k, upsample(self.age_weights[..., :nf], self.block).astype(np.float32),
-                upsample(self.age_weights[..., nf:], self.block).astype(np.float32))  # fmt: skip
+        k1, k2 = (upsample(w, self.block).astype(np.float32) for w in self._age_kernels)
+        return k, k1, k2
 
     # ------------------------------------------------------------------------------------------------- files
     def save(self, path: str | os.PathLike) -> Path:
