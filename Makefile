@@ -22,7 +22,7 @@ PY45 := $(VENV45)/bin/python
 STAMP45 := $(VENV45)/.installed
 BLENDER_TESTS := $(wildcard tests/test_blender_*.py) tests/test_extension_package.py
 
-.PHONY: venv venv45 build test test-blender45 demo facemodel corpus default-checkpoint edit-head age-estimator clean lint bench-farm
+.PHONY: venv venv45 build test test-blender45 demo facemodel corpus default-checkpoint edit-head age-estimator scan-denoiser clean lint bench-farm
 
 venv: $(STAMP)
 
@@ -82,6 +82,12 @@ edit-head: $(STAMP)
 # The age estimator fit-scan holds the detail fit's age at when no age is given (fit/age_estimate.py): a minute.
 age-estimator: $(STAMP)
 	$(PY) -m sdvae_addon age-estimator --data $(CORPUS) --out sdvae_addon/checkpoints/default.age.json
+
+# The scan denoiser fit-scan applies to its last extraction (fit/denoise.py): 48 synthetic scans (cached in
+# runs/denoiser-cache, so a rerun only trains) and 2,000 Adam steps; about 15 minutes here.
+scan-denoiser: $(STAMP)
+	$(PY) -m sdvae_addon scan-denoiser --out sdvae_addon/checkpoints/scan_denoiser.safetensors \
+		--cache runs/denoiser-cache
 
 lint: $(STAMP)
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .

@@ -115,8 +115,10 @@ def remove_face(ob, materials_before: set[str] | None = None) -> None:
 
 
 def scan_detail_map(fit) -> np.ndarray:
-    """The scan's own detail where it was measured, the fitted map elsewhere (mm)."""
-    return np.where(np.asarray(fit.mask, bool), fit.extracted_map_mm, fit.fitted_map_mm).astype(np.float32)
+    """The scan's own detail where it was measured (denoised unless Denoise Scan was off), the fitted map elsewhere
+    (mm)."""
+    measured = fit.extracted_map_mm if fit.denoised_map_mm is None else fit.denoised_map_mm
+    return np.where(np.asarray(fit.mask, bool), measured, fit.fitted_map_mm).astype(np.float32)
 
 
 def create_fitted_face(context, model, fit, scan_ob, *, checkpoint: str = "default", level: int = 1,

@@ -5,7 +5,7 @@ a worker thread from the UI (progress in the status bar, Esc cancels) and inline
 from __future__ import annotations
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..bridge.dependencies import status_text
 from ..sdvae_addon.errors import SdvaeError
@@ -40,6 +40,12 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
         description="The person's age when known, kept by the detail fit (0: estimated from the scan's detail, or "
         "fitted where the scan is unlike the corpus)",
     )  # fmt: skip
+    denoise_scan: BoolProperty(
+        name="Denoise Scan",
+        default=True,
+        description="Take the scanner's noise out of the scan's measured detail before the detail fit and in the "
+        "Scan detail (a CNN trained on synthetic scans); off: the detail exactly as measured",
+    )
     subdivision_level: IntProperty(name="Subdivision", default=1, min=0, max=4)
     detail: EnumProperty(
         name="Detail",
@@ -96,11 +102,12 @@ class SDVAE_OT_fit_scan(bpy.types.Operator):
             landmarks = found.points
         checkpoint, iterations, units = self.checkpoint or "default", self.iterations or None, self.units
         age = self.age_years or None
+        config = core.FitConfig(denoise=self.denoise_scan)
 
         def fit(progress=None, cancel=None):
             return core.fit_scan(scan, landmarks=landmarks, checkpoint=checkpoint, iterations=iterations,
                                  units=units, age_years=age, progress=progress, cancel=cancel,
-                                 face_model=model)  # fmt: skip
+                                 face_model=model, config=config)  # fmt: skip
 
         return ob, model, fit
 

@@ -180,6 +180,24 @@ def _age_estimator(args) -> int:
     return 0
 
 
+def _scan_denoiser(args) -> int:
+    from pathlib import Path
+
+    from .cli_util import progress_bar
+    from .fit.denoise import TrainConfig, simulate_pairs, train_denoiser
+
+    cfg = TrainConfig(scans=args.scans, steps=args.steps, seed=args.seed)
+    pairs = simulate_pairs(cfg, cache=Path(args.cache) if args.cache else None,
+                           progress=progress_bar("synthetic scans", "scan"))  # fmt: skip
+    bar = progress_bar("training", "step")
+    den = train_denoiser(pairs, cfg, progress=lambda i, n, loss: bar(i, n))
+    path = den.save(args.out)
+    v = den.meta["validation_rmse_mm"]
+    print(f"wrote {path}: on {cfg.validation} validation scans the extracted map's RMSE {v['extracted']:.4f} -> "
+          f"{v['denoised']:.4f} mm ({v['denoised'] / v['extracted']:.3f}x)")  # fmt: skip
+    return 0
+
+
 def _model(name: str):
     """A command in model/commands.py (imports torch when it runs)."""
 
@@ -554,6 +572,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE", help="the estimator to write (.age.json)")
     p.add_argument("--every", type=_whole(1), default=3, metavar="K", help="use every K-th map (default 3)")
     p.set_defaults(func=_age_estimator)
+
+    p = sub.add_parser(
+        "scan-denoiser",
+        help="train the CNN that takes the scanner's noise out of fit-scan's extracted map",
+        description="Simulate synthetic scans (the face model at random identity and expression, detail of "
+        "generator persons of the training seed, 0-0.06 mm noise a vertex, decimation, holes), extract each on its "
+        "true surface with fit-scan's 2 x 2 rays a texel, and train the residual CNN of sdvae_addon/fit/denoise.py "
+        "against the true maps; the last --validation scans score it. fit-scan and Fit to Scan use "
+        "sdvae_addon/checkpoints/scan_denoiser.safetensors (`make scan-denoiser`: 48 scans, about 15 minutes on "
+        "2 cores).",
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="the denoiser to write (.safetensors)")
+    p.add_argument("--scans", type=_whole(6), default=48, metavar="N", help="synthetic scans (default 48; 4 validate)")
+    p.add_argument("--steps", type=_whole(1), default=2000, metavar="N", help="Adam steps (default 2000)")
+    p.add_argument("--seed", type=_whole(0), default=1, help="seed of the scans and the training (default 1)")
+    p.add_argument("--cache", metavar="DIR", help="keep the simulated scans' maps here (a rerun reuses them)")
+    p.set_defaults(func=_scan_denoiser)
 
     p = sub.add_parser(
         "bench",

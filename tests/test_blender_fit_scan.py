@@ -69,13 +69,15 @@ def _fake_fit(model, similarity, latent, *, fail=None, seen=None):
     expression = np.clip(rng.normal(0, 0.3, 53), 0, 1)
     fitted = rng.normal(0, 0.05, (256, 256)).astype(np.float32)
     extracted = rng.normal(0, 0.05, (256, 256)).astype(np.float32)
+    denoised = (0.8 * extracted).astype(np.float32)
     mask = np.zeros((256, 256), bool)
     mask[64:192, 64:192] = True
     sim = Similarity(float(similarity[0]), np.asarray(similarity[1]), np.asarray(similarity[2]))
     result = types.SimpleNamespace(
         identity=identity, expression=expression, age_years=47.0, z_id=rng.normal(0, 1, latent).astype(np.float32),
         similarity=sim, units="cm", mm_per_unit=10.0, extracted_map_mm=extracted, mask=mask, fitted_map_mm=fitted,
-        report={"scan_to_surface_mm": {"after_details": {"median": 0.4}}}, warnings=("a warning from the fit",),
+        denoised_map_mm=denoised, report={"scan_to_surface_mm": {"after_details": {"median": 0.4}}},
+        warnings=("a warning from the fit",),
     )  # fmt: skip
 
     def fit_scan(scan, *, landmarks=None, checkpoint="default", iterations=None, units="auto", progress=None,
@@ -144,12 +146,14 @@ def test_fit_scan_builds_an_aligned_editable_face(scene_with_scan, fake_core, ad
     fn, fit = _fake_fit(ict_model, sim, latent, seen=seen)
     fake_core(fn)
     path = _landmarks_file(tmp_path, ob, ict_model)
-    assert bpy.ops.sdvae.fit_scan(landmarks_file=str(path), units="m", age_years=52.0) == {"FINISHED"}
+    assert bpy.ops.sdvae.fit_scan(landmarks_file=str(path), units="m", age_years=52.0, denoise_scan=False) == {
+        "FINISHED"
+    }
     face = bpy.context.active_object
     assert face is not ob and face.sdvae.is_face and face.name == "Scan SDVAE"
     # What the core got: the scan's evaluated mesh (the modifier's lift included) in its local space, the file's
-    # landmarks, the unit, the known age (0 would be "fit it": None).
-    assert seen["units"] == "m" and seen["age_years"] == 52.0
+    # landmarks, the unit, the known age (0 would be "fit it": None), Denoise Scan off.
+    assert seen["units"] == "m" and seen["age_years"] == 52.0 and seen["config"].denoise is False
     used = np.unique(np.array([p.vertices[:] for p in ob.data.polygons]))  # the core drops loose vertices
     np.testing.assert_array_equal(used, np.arange(len(used)))
     np.testing.assert_allclose(seen["scan"].vertices, before_co[used] + [0.0, 0.0, LIFT], atol=1e-6)
@@ -188,13 +192,13 @@ def test_scan_detail_option_keeps_measured_detail(scene_with_scan, fake_core, ad
     path = _landmarks_file(tmp_path, ob, ict_model)
     assert bpy.ops.sdvae.fit_scan(landmarks_file=str(path), detail="SCAN") == {"FINISHED"}
     face = bpy.context.active_object
-    # the scan's detail is its source map, shown as measured where it was measured (Denoise Source off)
+    # the scan's detail is its source map: the scan denoiser's map where it was measured (Denoise Source off)
     assert not face.sdvae.denoise_source
     shown = addon.bridge.face_object.read_map(face.sdvae.image)
-    np.testing.assert_allclose(shown[fit.mask], fit.extracted_map_mm[fit.mask], atol=1e-6)
+    np.testing.assert_allclose(shown[fit.mask], fit.denoised_map_mm[fit.mask], atol=1e-6)
     np.testing.assert_allclose(shown[~fit.mask], fit.fitted_map_mm[~fit.mask], atol=1e-6)
     rt = addon.bridge.live.runtime("default")
-    source = np.where(fit.mask, fit.extracted_map_mm, fit.fitted_map_mm).astype(np.float32)
+    source = np.where(fit.mask, fit.denoised_map_mm, fit.fitted_map_mm).astype(np.float32)
     code = np.asarray(fit.expression, np.float32)
     face.sdvae.denoise_source = True  # on: the edit head's capture noise taken out at every state
     want = source + rt.edit_head.change(source, code, code, fit.age_years, denoise=True)
@@ -258,6 +262,7 @@ def test_automatic_landmarks_in_blender(scene_with_scan, fake_core, addon, ict_m
     before_scenes = len(bpy.data.scenes)
     assert bpy.ops.sdvae.fit_scan() == {"FINISHED"}
     assert seen["age_years"] is None  # Age 0: fitted
+    assert seen["config"].denoise  # Denoise Scan is on by default
     lm = seen["landmarks"]
     co = _evaluated_local(ob)[ict_model.landmark_vertices]
     err_mm = np.linalg.norm(lm - co, axis=1) / sim[0] * 10.0

@@ -321,7 +321,12 @@ def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthe
     paths = write_fit(fit, tmp_path / "out")
     np.testing.assert_array_equal(mapio.read_map(paths["fitted_map"]), fit.fitted_map_mm)
     completed = mapio.read_map(paths["completed_map"])
-    np.testing.assert_array_equal(completed[fit.mask], fit.extracted_map_mm[fit.mask])
+    # the scan's detail is kept denoised (the shipped scan denoiser), the raw extraction beside it
+    assert fit.report["denoised"] and fit.denoised_map_mm is not None
+    np.testing.assert_array_equal(mapio.read_map(paths["denoised_map"]), fit.denoised_map_mm)
+    np.testing.assert_array_equal(mapio.read_map(paths["extracted_map"]), fit.extracted_map_mm)
+    assert 0 < fit.report["denoise_change_rms_mm"] < 0.5 * np.sqrt(np.mean(fit.extracted_map_mm[fit.mask] ** 2))
+    np.testing.assert_array_equal(completed[fit.mask], fit.denoised_map_mm[fit.mask])
     np.testing.assert_array_equal(completed[~fit.mask], fit.fitted_map_mm[~fit.mask])
     params = json.loads(paths["params"].read_text())
     assert params["units"] == "mm" and len(params["identity"]) == 100 and len(params["expression"]) == 53
@@ -336,8 +341,11 @@ def test_point_cloud_fit_subsamples_and_estimates_normals(ict_model, detail_mode
     syn = synthetic
     cloud = clean_scan(syn.scan.vertices[::2], None, name="cloud")
     fit = fit_scan(cloud, landmarks=syn.landmarks, face_model=ict_model, detail_model=detail_model,
-                   config=quick_config(max_points=20_000))  # fmt: skip
+                   config=quick_config(max_points=20_000, denoise=False))  # fmt: skip
     assert fit.report["point_cloud"]
+    # Denoise Scan off: the scan's detail is the extraction as measured
+    assert not fit.report["denoised"] and fit.denoised_map_mm is None
+    np.testing.assert_array_equal(fit.completed_map_mm[fit.mask], fit.extracted_map_mm[fit.mask])
     assert any("20,000-point subsample" in w for w in fit.warnings)
     assert rotation_error_deg(fit.similarity.rotation, syn.similarity.rotation) < 0.3
     assert fit.report["coverage"] > 0.6
@@ -404,6 +412,9 @@ def test_lee_perry_smith_end_to_end(ict_model, detail_model):
         and ref["scan_to_surface_mm"]["after"]["p90"] > 1.02 * ref["scan_to_surface_mm"]["before"]["p90"]
     )
     assert any("give the age" in w for w in fit.warnings)
+    # its detail (RMS 0.46 mm measured) is far deeper than the scan denoiser's training scans': kept as measured
+    assert not r["denoised"] and fit.denoised_map_mm is None
+    assert any("kept as measured, not denoised" in w for w in fit.warnings)
 
 
 @pytest.mark.skipif(not LPS.exists(), reason="../shared/assets/scans/LeePerrySmith not available")
@@ -451,7 +462,7 @@ def test_eval_fit_scan_scores_the_products_maps_and_edits(tmp_path):
 
     r = evaluate_scan_fits(EvalConfig(cases=1, levels=1, pca_latent=16, pca_identities=2))
     case, s = r["cases"][0], r["summary"]
-    assert set(case["rmse_mm"]) == {"zero", "extracted", "pca128", "sdvae", "completed_denoised"}
+    assert set(case["rmse_mm"]) == {"zero", "extracted", "extracted_denoised", "pca128", "sdvae", "completed_denoised"}
     assert set(case["edit_rmse_mm"]) == {"unchanged", "unchanged_completed", "direct", "residual", "residual_head",
                                          "residual_head_denoised"}  # fmt: skip
     # the scan's own detail is real detail: extracted and denoised well below the zero map where it was measured
@@ -462,6 +473,9 @@ def test_eval_fit_scan_scores_the_products_maps_and_edits(tmp_path):
     assert case["edit_rmse_mm"]["residual_head"] < case["edit_rmse_mm"]["unchanged"]
     t = s["targets"]
     assert t["visible_extracted_le_half_zero"] == (s["extracted_visible_mm"] <= 0.5 * s["zero_visible_mm"])
+    assert t["visible_extracted_denoised_le_half_zero"] == (
+        s["extracted_denoised_visible_mm"] <= 0.5 * s["zero_visible_mm"]
+    )
     assert t["visible_denoised_le_half_zero"] == (s["completed_denoised_visible_mm"] <= 0.5 * s["zero_visible_mm"])
     assert t["edit_head_below_unchanged_completed"] == (s["edit_residual_head_mm"] < s["edit_unchanged_completed_mm"])
     files = write_report(r, tmp_path / "scan.json")

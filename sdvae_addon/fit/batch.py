@@ -173,12 +173,13 @@ def run_folder(
 def fit_scan_file(scan: Path, landmarks: Path | None, out_dir: Path, options: dict) -> dict:
     """The real fit of one input (what `fit-scan SCAN` does): load, fit, write; returns name -> Path."""
     from .landmark_io import read_landmarks
-    from .scan import fit_scan, load_scan, write_fit
+    from .scan import FitConfig, fit_scan, load_scan, write_fit
 
     units = options.get("units", "auto")
     s = load_scan(scan, units=units)
     fit = fit_scan(
         s, landmarks=read_landmarks(landmarks) if landmarks else None, checkpoint=options.get("checkpoint", "default"),
         iterations=options.get("iterations"), units=units, age_years=options.get("age_years"),
+        config=FitConfig(denoise=options.get("denoise", True)),
     )  # fmt: skip
     return write_fit(fit, out_dir)

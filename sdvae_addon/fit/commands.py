@@ -49,7 +49,8 @@ def _fit_folder(args) -> int:
         )
     if args.index is not None and args.all:
         raise SdvaeError("give --index I (one input, a farm task) or --all (every input), not both")
-    options = {"units": args.units, "iterations": args.iterations, "checkpoint": args.checkpoint}
+    options = {"units": args.units, "iterations": args.iterations, "checkpoint": args.checkpoint,
+               "denoise": not args.no_denoise}  # fmt: skip
     if args.age is not None:
         options["age_years"] = args.age
     s = run_folder(args.folder, args.out, index=args.index, options=options, force=args.force, log=_printer())
@@ -64,7 +65,7 @@ def _fit_one(args) -> int:
     from tqdm import tqdm
 
     from .landmark_io import read_landmarks
-    from .scan import fit_scan, load_scan, write_fit
+    from .scan import FitConfig, fit_scan, load_scan, write_fit
 
     scan = load_scan(args.scan, units=args.units)
     landmarks = read_landmarks(args.landmarks) if args.landmarks else None
@@ -77,7 +78,7 @@ def _fit_one(args) -> int:
     try:
         fit = fit_scan(
             scan, landmarks=landmarks, checkpoint=args.checkpoint, iterations=args.iterations, units=args.units,
-            age_years=args.age, progress=progress,
+            age_years=args.age, progress=progress, config=FitConfig(denoise=not args.no_denoise),
         )  # fmt: skip
     finally:
         bar.close()
@@ -149,7 +150,8 @@ def add_parsers(sub, whole) -> None:
         help="fit the face model and SDVAE to a 3D face scan (paper §4.1)",
         description="Fit similarity, identity and expression of the face model, then the detail model's identity "
         "code, expression and age, to a scan (OBJ, PLY, STL, GLB/glTF; mesh or point cloud), from 68 Multi-PIE "
-        "landmarks. Writes OUT/detailed.obj (scan space and unit), extracted_map.exr and fitted_map.exr (mm), "
+        "landmarks. Writes OUT/detailed.obj (scan space and unit), extracted_map.exr, denoised_map.exr, "
+        "fitted_map.exr and completed_map.exr (mm), "
         "mask.png, params.json and report.json. --folder DIR: every scan of a folder, OUT/<stem>/ each (one "
         "--index per farm task).",
     )
@@ -166,6 +168,9 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--age", type=_age, metavar="YEARS",
                    help="the person's age, when known: the detail fit keeps it (default: estimated from the scan's "
                    "detail, fit/age_estimate.py; fitted where the scan's detail is unlike the corpus')")  # fmt: skip
+    p.add_argument("--no-denoise", action="store_true",
+                   help="keep the scan's extracted detail as measured (default: the scan denoiser, fit/denoise.py, "
+                   "takes the scanner's noise out before the detail fit and in the completed map)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report (with --folder: the summary) as JSON")
     b = p.add_argument_group(
         "batch fit (--folder)",

@@ -1,9 +1,10 @@
 """`eval-fit scan`: scan fitting end to end on synthetic scans with ground truth (issue 18, item 6).
 
 Per case: detail-map RMSE against the truth in the visible and in the missing region for the large-scale fit
-alone (zero map), the extracted map (visible only), the same energy with a PCA-128 basis (fitted on generator maps
-of the training seed) and SDVAE; the large-scale errors (similarity, surface); and the edit test: the fitted
-identity decoded at other expressions and ages against the generator's truth, beside leaving the map unchanged.
+alone (zero map), the extracted map and the scan denoiser's (visible only), the same energy with a PCA-128 basis
+(fitted on generator maps of the training seed) and SDVAE; the large-scale errors (similarity, surface); and the
+edit test: the fitted identity decoded at other expressions and ages against the generator's truth, beside leaving
+the map unchanged.
 """
 
 from __future__ import annotations
@@ -106,6 +107,8 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
                 "missing": _rmse(fit.fitted_map_mm, truth, missing),
             },  # fmt: skip
         }
+        if fit.denoised_map_mm is not None:  # the scan denoiser's map (what the completed map holds where measured)
+            rows["extracted_denoised"] = {"visible": _rmse(fit.denoised_map_mm, truth, visible), "missing": None}
         completed = fit.completed_map_mm
         # The edit source's state as Fit to Scan sets it: the large-scale fit's expression and the fitted age.
         state = (fit.z_id, fit.expression, fit.age_years)
@@ -166,8 +169,9 @@ def evaluate_scan_fits(cfg: EvalConfig = EvalConfig(), checkpoint="default", pro
         pictures.append(
             (truth, fit.extracted_map_mm, pca_map, fit.fitted_map_mm, completed, fit.mask, syn.missing, hole)
         )
-        say(f"case {k} ({hole}, {syn.units}, {len(syn.scan.vertices):,} vertices): visible zero/extracted/PCA/SDVAE "
-            + "/".join(f"{rows[m]['visible']:.4f}" for m in ("zero", "extracted", "pca128", "sdvae"))
+        shown = [m for m in ("zero", "extracted", "extracted_denoised", "pca128", "sdvae") if m in rows]
+        say(f"case {k} ({hole}, {syn.units}, {len(syn.scan.vertices):,} vertices): visible {'/'.join(shown)} "
+            + "/".join(f"{rows[m]['visible']:.4f}" for m in shown)
             + " mm, missing zero/PCA/SDVAE "
             + "/".join(f"{rows[m]['missing']:.4f}" for m in ("zero", "pca128", "sdvae"))
             + " mm; edit unchanged/direct/residual " + "/".join(f"{case['edit_rmse_mm'][m]:.4f}"
@@ -185,6 +189,7 @@ def _summary(cases: list[dict]) -> dict:
     methods = [m for m in cases[0]["rmse_mm"]]
     out = {f"{m}_{r}_mm": mean(m, r) for m in methods for r in ("visible", "missing")}
     out.pop("extracted_missing_mm")
+    out.pop("extracted_denoised_missing_mm", None)
     for k in cases[0]["edit_rmse_mm"]:
         out[f"edit_{k}_mm"] = float(np.mean([c["edit_rmse_mm"][k] for c in cases]))
     out["surface_rms_mm"] = float(np.mean([c["surface_rms_mm"] for c in cases]))
@@ -197,6 +202,10 @@ def _summary(cases: list[dict]) -> dict:
         # what Fit to Scan's Scan detail shows where the scan was measured
         "visible_extracted_le_half_zero": out["extracted_visible_mm"] <= 0.5 * out["zero_visible_mm"],
     }
+    if "extracted_denoised_visible_mm" in out:  # the scan's detail as Fit to Scan keeps it (Denoise Scan on)
+        out["targets"]["visible_extracted_denoised_le_half_zero"] = (
+            out["extracted_denoised_visible_mm"] <= 0.5 * out["zero_visible_mm"]
+        )
     if "completed_denoised_visible_mm" in out:
         t = out["targets"]
         t["visible_denoised_le_half_zero"] = out["completed_denoised_visible_mm"] <= 0.5 * out["zero_visible_mm"]
@@ -217,7 +226,7 @@ def write_report(report: dict, out: Path) -> list[Path]:
     atomic_write_text(out, json.dumps(data, indent=1) + "\n")
     pics = report["_pictures"]
     fig, axes = plt.subplots(len(pics), 6, figsize=(12, 2.1 * len(pics)), squeeze=False)
-    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "completed (Scan detail)", "valid (light), hole (dark)")
+    titles = ("truth", "extracted", "PCA-128 fit", "SDVAE fit", "Scan detail (denoised)", "valid / hole")
     for row, (truth, ex, pca_map, fitted, shown, mask, missing, hole) in zip(axes, pics, strict=True):
         for ax, img, title in zip(row[:5], (truth, ex, pca_map, fitted, shown), titles[:5], strict=True):
             ax.imshow(img, origin="lower", cmap="RdBu_r", vmin=-0.12, vmax=0.12)
@@ -226,7 +235,8 @@ def write_report(report: dict, out: Path) -> list[Path]:
         row[5].set_title(f"{titles[5]}: {hole}", fontsize=8)
         for ax in row:
             ax.set_axis_off()
-    fig.suptitle("eval-fit scan: detail maps (mm, ±0.12), forehead up", fontsize=9)
+    fig.suptitle("eval-fit scan: detail maps (mm, ±0.12), forehead up; Scan detail: the denoised extraction where "
+                 "measured, the SDVAE fit in the holes", fontsize=9)  # fmt: skip
     fig.tight_layout()
     png = out.with_suffix(".png")
     buf = io.BytesIO()

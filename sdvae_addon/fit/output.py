@@ -1,5 +1,5 @@
-"""What `fit-scan` writes: the detailed mesh (OBJ with UVs, in the scan's space and unit), the extracted, fitted
-and completed maps (EXR, mm), the validity mask (PNG), parameters and report (JSON). Every file is written
+"""What `fit-scan` writes: the detailed mesh (OBJ with UVs, in the scan's space and unit), the extracted, denoised,
+fitted and completed maps (EXR, mm), the validity mask (PNG), parameters and report (JSON). Every file is written
 atomically."""
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from ..paths import atomic_path, atomic_write_text
 FILES = {
     "mesh": "detailed.obj",
     "extracted_map": "extracted_map.exr",
+    "denoised_map": "denoised_map.exr",
     "fitted_map": "fitted_map.exr",
     "completed_map": "completed_map.exr",
     "mask": "mask.png",
@@ -68,6 +69,10 @@ def write_outputs(fit, out_dir) -> dict:
     paths = {k: out / v for k, v in FILES.items()}
     write_obj(paths["mesh"], fit.mesh_vertices, fit.mesh_topology)
     mapio.write_exr(paths["extracted_map"], fit.extracted_map_mm)
+    if fit.denoised_map_mm is None:
+        paths.pop("denoised_map")
+    else:
+        mapio.write_exr(paths["denoised_map"], fit.denoised_map_mm)
     mapio.write_exr(paths["fitted_map"], fit.fitted_map_mm)
     mapio.write_exr(paths["completed_map"], fit.completed_map_mm)
     with atomic_path(paths["mask"]) as tmp:

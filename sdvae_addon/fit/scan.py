@@ -57,6 +57,7 @@ class FitConfig:
     max_points: int = MAX_POINTS
     distance_points: int = 50_000  # scan points for the scan-to-surface distances
     estimate_age: bool = True  # no age given: estimate it from the extracted detail (`age_estimate.py`) and hold it
+    denoise: bool = True  # take the scanner's noise out of the last extraction (`denoise.py`) when the denoiser ships
 
     def with_iterations(self, n: int | None) -> FitConfig:
         """`--iterations N`: N LBFGS iterations per stage (large-scale inner loop and detail fit)."""
@@ -88,12 +89,18 @@ class ScanFit:
     mesh_topology: object  # FaceTopology of the subdivided face (quads, UVs)
     warnings: tuple[str, ...] = ()
     scan_name: str = "scan"
+    denoised_map_mm: np.ndarray | None = None  # (H, W) the extracted map with the scanner's noise taken out
+
+    @property
+    def scan_detail_mm(self) -> np.ndarray:
+        """(H, W) the scan's own detail: the denoised extraction (the raw one without a denoiser)."""
+        return self.extracted_map_mm if self.denoised_map_mm is None else self.denoised_map_mm
 
     @property
     def completed_map_mm(self) -> np.ndarray:
-        """(H, W) the scan's own detail where it was measured, the fitted map elsewhere (what a residual edit
-        should start from: `DetailModel.edit(fit.completed_map_mm, fit.z_id, ...)`)."""
-        return np.where(self.mask, self.extracted_map_mm, self.fitted_map_mm).astype(np.float32)
+        """(H, W) the scan's own detail where it was measured (denoised), the fitted map elsewhere (what a
+        residual edit should start from: `DetailModel.edit(fit.completed_map_mm, fit.z_id, ...)`)."""
+        return np.where(self.mask, self.scan_detail_mm, self.fitted_map_mm).astype(np.float32)
 
 
 class _Clock:
@@ -164,7 +171,12 @@ def fit_scan(
     cfg = (config or FitConfig()).with_iterations(iterations)
     if age_years is not None:
         cfg = dataclasses.replace(cfg, detail=dataclasses.replace(cfg.detail, age_years=float(age_years)))
-    clock = _Clock(progress, cancel, total=2 + 3 * cfg.rounds + 1)
+    denoiser = None
+    if cfg.denoise:
+        from .denoise import load_denoiser
+
+        denoiser = load_denoiser()  # None: not shipped (a source checkout before `make scan-denoiser`)
+    clock = _Clock(progress, cancel, total=2 + 3 * cfg.rounds + 1 + (denoiser is not None))
     t_start = time.perf_counter()
     warnings = list(scan.notes)
     from ..api import DetailModel
@@ -200,7 +212,7 @@ def fit_scan(
         from .age_estimate import load_beside
 
         estimator = load_beside(dm.source)  # None: a checkpoint without one fits the age with the rest
-    shape = detail = extraction = None
+    shape = detail = extraction = denoised = None
     for r in range(cfg.rounds):
         scfg = (
             shape_cfg
@@ -248,10 +260,23 @@ def fit_scan(
                     "cannot be read from it; the detail fit's age is used, which is unreliable: give the age "
                     "(--age, Fit to Scan's Age)"
                 )
-        detail = clock.stage(f"detail {r + 1}/{cfg.rounds}", fit_sdvae, dm, extraction.map_mm, extraction.mask,
+        measured = extraction.map_mm
+        if r == cfg.rounds - 1 and denoiser is not None:  # the map the fit keeps (its 2 x 2 rays: what it learnt)
+            suits, rms = denoiser.suits(extraction.map_mm, extraction.mask)
+            if suits:
+                denoised = measured = clock.stage("denoise", denoiser.apply, extraction.map_mm, extraction.mask)
+            else:
+                warnings.append(
+                    f"the scan's detail (RMS {rms:.2f} mm) is far deeper than the scan denoiser's training scans' "
+                    "(synthetic skin detail): it is kept as measured, not denoised"
+                )
+        detail = clock.stage(f"detail {r + 1}/{cfg.rounds}", fit_sdvae, dm, measured, extraction.mask,
                              shape.expression, cfg.detail, start=detail)  # fmt: skip
     fitted_map = (detail.map_mm * face_mask).astype(np.float32)
-    surf = clock.stage("compose", _compose, model, shape, fitted_map, cfg.output_levels, extraction.map_mm)
+    scan_detail = extraction.map_mm if denoised is None else denoised
+    change = (scan_detail - extraction.map_mm)[extraction.mask]
+    change_rms = None if denoised is None else float(np.sqrt(np.mean(change**2)))
+    surf = clock.stage("compose", _compose, model, shape, fitted_map, cfg.output_levels, scan_detail)
     dist = _distances(scan, geom, surf, units_info.mm_per_unit, cfg.distance_points, size)
     clock.times["total"] = time.perf_counter() - t_start
     if progress is not None:
@@ -270,6 +295,8 @@ def fit_scan(
         "coverage": extraction.coverage,
         "rejected_texels": extraction.rejected,
         "detail_rmse_valid_mm": detail.stats["rmse_valid_mm"],
+        "denoised": denoised is not None,
+        "denoise_change_rms_mm": change_rms,
         "refinement": shape.stats.get("refine"),  # the last round's dense refinement: kept or not, and why
         "age_years": detail.age_years,
         "age_source": age_source,
@@ -281,7 +308,7 @@ def fit_scan(
     return ScanFit(
         shape.identity, shape.expression, detail.age_years, detail.z_id, shape.similarity, units_info.name,
         units_info.mm_per_unit, extraction.map_mm, extraction.mask, fitted_map, report, lm, detail.expression,
-        surf["detailed"], surf["topology"], tuple(warnings), scan.name,
+        surf["detailed"], surf["topology"], tuple(warnings), scan.name, denoised,
     )  # fmt: skip
 
 

@@ -89,14 +89,16 @@ def make_synthetic_scan(
     max_rotation_deg: float = 35.0,
     identity_sigma: float = 0.7,
     person_index: int | None = None,
+    person_seed: int = HELD_OUT_SEED,
 ) -> SyntheticScan:
-    """A scan with known truth; everything not given is drawn from `seed`."""
+    """A scan with known truth; everything not given is drawn from `seed`. The detail is generator person
+    `person_index` of generator seed `person_seed` (default: the evaluation's held-out seed)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5CA9]))
     names = model.expression_names
     identity = np.clip(rng.normal(0, identity_sigma, model.num_identities), -2.5, 2.5).astype(np.float32)
     table = expression_table(names)
     expression = (table[rng.integers(1, len(table))] * rng.uniform(0.4, 0.9)).astype(np.float32)
-    person = generator.identity(HELD_OUT_SEED, int(rng.integers(0, 10_000) if person_index is None else person_index))
+    person = generator.identity(person_seed, int(rng.integers(0, 10_000) if person_index is None else person_index))
     age = float(rng.uniform(20, 66))
     map_mm = generator.render(person, expression, age=age)
     verts = np.asarray(model.vertices(identity, expression), np.float64)
