@@ -84,7 +84,7 @@ age-estimator: $(STAMP)
 	$(PY) -m sdvae_addon age-estimator --data $(CORPUS) --out sdvae_addon/checkpoints/default.age.json
 
 # The scan denoiser fit-scan applies to its last extraction (fit/denoise.py): 48 synthetic scans (cached in
-# runs/denoiser-cache, so a rerun only trains) and 2,000 Adam steps; about 15 minutes here.
+# runs/denoiser-cache, so a rerun only trains; about 8 s a scan) and 2,000 Adam steps (5.5 min here).
 scan-denoiser: $(STAMP)
 	$(PY) -m sdvae_addon scan-denoiser --out sdvae_addon/checkpoints/scan_denoiser.safetensors \
 		--cache runs/denoiser-cache

@@ -579,9 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate synthetic scans (the face model at random identity and expression, detail of "
         "generator persons of the training seed, 0-0.06 mm noise a vertex, decimation, holes), extract each on its "
         "true surface with fit-scan's 2 x 2 rays a texel, and train the residual CNN of sdvae_addon/fit/denoise.py "
-        "against the true maps; the last --validation scans score it. fit-scan and Fit to Scan use "
-        "sdvae_addon/checkpoints/scan_denoiser.safetensors (`make scan-denoiser`: 48 scans, about 15 minutes on "
-        "2 cores).",
+        "against the true maps; the last 4 scans score it. fit-scan and Fit to Scan use "
+        "sdvae_addon/checkpoints/scan_denoiser.safetensors (`make scan-denoiser`: 48 scans of about 8 s each, then "
+        "about 5 minutes of training on 2 cores).",
     )
     p.add_argument("--out", required=True, metavar="FILE", help="the denoiser to write (.safetensors)")
     p.add_argument("--scans", type=_whole(6), default=48, metavar="N", help="synthetic scans (default 48; 4 validate)")

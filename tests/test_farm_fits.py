@@ -131,7 +131,8 @@ def test_cli_folder_exit_codes_and_summary(tmp_path, monkeypatch, capsys):
     assert main(["fit-scan", "--folder", str(d), "--out", str(out), "--index", "1", "--units", "cm", "--json"]) == 0
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s["selected"] == [1] and s["done"][0]["input"] == "b.ply"
-    assert fake.calls == [("b.ply", None, {"units": "cm", "iterations": None, "checkpoint": "default"})]
+    options = {"units": "cm", "iterations": None, "checkpoint": "default", "denoise": True}
+    assert fake.calls == [("b.ply", None, options)]
     assert main(["fit-scan", "--folder", str(d), "--out", str(out), "--all", "--units", "cm"]) == 1
     assert [c[0] for c in fake.calls] == ["b.ply", "a.obj", "c.stl"]  # b skipped (verified), c failed
     assert (out / "a" / batch.DONE).is_file() and not (out / "c" / batch.DONE).exists()
@@ -252,6 +253,7 @@ def test_openjd_run_one_task_per_scan(tmp_path):
     assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
     for stem, name in (("a", "a.obj"), ("b", "b.ply"), ("c", "c.stl")):
         rep = json.loads((out / stem / "report.json").read_text())
-        assert rep == {"input": name, "options": {"units": "mm", "iterations": 5, "checkpoint": "default"}}
+        assert rep == {"input": name, "options": {"units": "mm", "iterations": 5, "checkpoint": "default",
+                                                  "denoise": True}}  # fmt: skip
         assert (out / stem / batch.DONE).is_file()
     assert sorted(p.name for p in (out / "summaries").iterdir()) == ["fit_0000.json", "fit_0001.json", "fit_0002.json"]

@@ -68,6 +68,8 @@ def test_a_file_that_is_not_a_denoiser_says_what_to_do(tmp_path):
     bad.write_bytes(b"not a safetensors file")
     with pytest.raises(CheckpointError, match="scan-denoiser --out"):
         ScanDenoiser.load(bad)
+    with pytest.raises(CheckpointError, match="not found: build it with `make scan-denoiser`"):
+        ScanDenoiser.load(tmp_path / "none.safetensors")
 
 
 def test_the_shipped_denoiser_takes_noise_out_of_an_unseen_scan(ict_model):

@@ -106,6 +106,9 @@ class ScanDenoiser:
         from safetensors import SafetensorError, safe_open
 
         path = Path(path)
+        if not path.is_file():
+            raise CheckpointError(f"scan denoiser {path} not found: build it with `make scan-denoiser`, or fit "
+                                  "without denoising (fit-scan --no-denoise)")  # fmt: skip
         try:
             with safe_open(str(path), "pt") as f:
                 header = f.metadata() or {}
