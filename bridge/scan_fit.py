@@ -114,13 +114,6 @@ def remove_face(ob, materials_before: set[str] | None = None) -> None:
                 bpy.data.materials.remove(mat)
 
 
-def scan_detail_map(fit) -> np.ndarray:
-    """The scan's own detail where it was measured (denoised unless Denoise Scan was off), the fitted map elsewhere
-    (mm)."""
-    measured = fit.extracted_map_mm if fit.denoised_map_mm is None else fit.denoised_map_mm
-    return np.where(np.asarray(fit.mask, bool), measured, fit.fitted_map_mm).astype(np.float32)
-
-
 def create_fitted_face(context, model, fit, scan_ob, *, checkpoint: str = "default", level: int = 1,
                        detail: str = "FITTED", name: str | None = None) -> bpy.types.Object:  # fmt: skip
     """A new SDVAE face with the fit's identity (mesh), expression (shape keys), age, identity code and map,
@@ -150,7 +143,8 @@ def create_fitted_face(context, model, fit, scan_ob, *, checkpoint: str = "defau
         props.checkpoint = checkpoint
         props.age_years = float(fit.age_years)
         live.set_identity_code(ob, np.asarray(fit.z_id, np.float32))
-        source = scan_detail_map(fit) if detail == "SCAN" else np.asarray(fit.fitted_map_mm, np.float32)
+        # Scan: the scan's own detail where it was measured (denoised unless Denoise Scan was off), fitted elsewhere
+        source = np.asarray(fit.completed_map_mm if detail == "SCAN" else fit.fitted_map_mm, np.float32)
         # the scan's detail is shown as measured (Denoise Source off): since the extraction averages sub-texel rays
         # on a densely refined surface, the edit head's denoising costs more than it takes out (`eval-fit scan`:
         # visible 0.0277 mm denoised against 0.0265 as measured; edits 0.0391 against 0.0388)

@@ -76,7 +76,8 @@ def _fake_fit(model, similarity, latent, *, fail=None, seen=None):
     result = types.SimpleNamespace(
         identity=identity, expression=expression, age_years=47.0, z_id=rng.normal(0, 1, latent).astype(np.float32),
         similarity=sim, units="cm", mm_per_unit=10.0, extracted_map_mm=extracted, mask=mask, fitted_map_mm=fitted,
-        denoised_map_mm=denoised, report={"scan_to_surface_mm": {"after_details": {"median": 0.4}}},
+        denoised_map_mm=denoised, completed_map_mm=np.where(mask, denoised, fitted),
+        report={"scan_to_surface_mm": {"after_details": {"median": 0.4}}},
         warnings=("a warning from the fit",),
     )  # fmt: skip
 

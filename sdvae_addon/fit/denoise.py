@@ -178,9 +178,7 @@ def simulate_pairs(cfg: TrainConfig, cache: Path | None = None, progress=None) -
     from ..facemodel.ict import load_ict
     from .extract import texel_sampler
 
-    model = load_ict()
-    gen = DetailGenerator(model)
-    sampler = texel_sampler(model, 2 * gen.anatomy.face_mask.shape[0], 1)
+    tools = None  # (face model, generator, sampler): loaded once, when the first scan is not cached
     pairs = []
     for i in range(cfg.scans):
         f = None if cache is None else Path(cache) / f"pair_{cfg.seed}_{i}.npz"
@@ -188,7 +186,11 @@ def simulate_pairs(cfg: TrainConfig, cache: Path | None = None, progress=None) -
             with np.load(f) as d:
                 pair = {k: d[k] for k in d.files}
         else:
-            pair = simulate_pair(model, gen, i, cfg.seed, cfg.noise_mm, sampler)
+            if tools is None:
+                model = load_ict()
+                gen = DetailGenerator(model)
+                tools = (model, gen, texel_sampler(model, 2 * gen.anatomy.face_mask.shape[0], 1))
+            pair = simulate_pair(tools[0], tools[1], i, cfg.seed, cfg.noise_mm, tools[2])
             if f is not None:
                 f.parent.mkdir(parents=True, exist_ok=True)
                 with atomic_path(f) as tmp, open(tmp, "wb") as fh:

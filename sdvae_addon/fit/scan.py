@@ -274,8 +274,9 @@ def fit_scan(
                              shape.expression, cfg.detail, start=detail)  # fmt: skip
     fitted_map = (detail.map_mm * face_mask).astype(np.float32)
     scan_detail = extraction.map_mm if denoised is None else denoised
-    change = (scan_detail - extraction.map_mm)[extraction.mask]
-    change_rms = None if denoised is None else float(np.sqrt(np.mean(change**2)))
+    change_rms = (
+        float(np.sqrt(np.mean((denoised - extraction.map_mm)[extraction.mask] ** 2))) if denoised is not None else None
+    )
     surf = clock.stage("compose", _compose, model, shape, fitted_map, cfg.output_levels, scan_detail)
     dist = _distances(scan, geom, surf, units_info.mm_per_unit, cfg.distance_points, size)
     clock.times["total"] = time.perf_counter() - t_start
