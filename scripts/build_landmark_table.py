@@ -1,4 +1,5 @@
-"""Rebuild `sdvae_addon/fit/mediapipe_to_ict68.json`: MediaPipe's 478 points -> ICT-FaceKit's 68 landmark vertices.
+"""Rebuild `sdvae_addon/fit/mediapipe_to_ict68.json` (scans) or, with `--photo`, `mediapipe_to_ict68_photo.json`
+(photos and video): MediaPipe's 478 points -> ICT-FaceKit's 68 landmark vertices.
 
 The table is derived from the face model itself. ICT faces are rendered the way scans are (Workbench, grey,
 orthographic, from their own front, framed as `detect_scan_landmarks` frames a face): the neutral and 31 random
@@ -7,7 +8,13 @@ each of the 68 landmark vertices, projected into the pictures, is written as a w
 nearest to it (weights summing to 1, least squares over all pictures with a small ridge). On held-out random faces
 this halves the jaw line's bias against a barycentric table from the neutral alone (README: figures).
 
-    .venv/bin/python scripts/build_landmark_table.py [--out PATH] [--ict-facekit PATH] [--mediapipe-model PATH]
+The photo table (`--photo`) is solved the same way on what a photo shows instead: Blender Cycles renders
+(`evaluate_image.cycles_scene`: skin albedo with eyebrows and lips, eyeballs with an iris, a random soft sun) of
+random identities and mild expressions in random poses (yaw ±25°, pitch ±12°, roll ±6°), distances and focal
+lengths, through a perspective camera; seeds of their own, never `eval-fit image`'s (about 10 s a render).
+
+    .venv/bin/python scripts/build_landmark_table.py [--photo] [--faces N] [--out PATH] [--ict-facekit PATH]
+        [--mediapipe-model PATH]
 """
 
 from __future__ import annotations
@@ -32,6 +39,9 @@ NEIGHBOURS = 8  # MediaPipe points per landmark
 RIDGE_PX2 = 100.0  # pulls the weights towards equal shares where the pictures do not decide them
 IDENTITY_SD = 1.0  # identity coefficients ~ N(0, 1)
 EXPRESSION_SD = 0.15  # expression coefficients ~ max(0, N(0, 0.15)): mild, mixed expressions
+PHOTO_FACES = 48
+PHOTO_SEED = 7319  # eval-fit image draws its cases from seeds [0..] x case
+PHOTO_SIZE_PX = 512
 
 
 def training_faces(model, n: int = FACES, seed: int = SEED):
@@ -125,6 +135,72 @@ def build(ict_path=None, model_path=None, size_px: int | None = None, faces: int
     }
 
 
+def build_photo(ict_path=None, model_path=None, faces: int = PHOTO_FACES, progress=print) -> dict:
+    import tempfile
+
+    from scipy.spatial.transform import Rotation
+
+    from sdvae_addon.facemodel.ict import load_ict
+    from sdvae_addon.fit.evaluate_image import cycles_scene, render
+    from sdvae_addon.fit.image_fit import Camera, project
+    from sdvae_addon.fit.mediapipe_model import FaceFinder, sha256_of
+
+    model = load_ict(ict_path)
+    ids = model.landmark_vertices.astype(np.int64)
+    size = PHOTO_SIZE_PX
+    zero_map = np.zeros((256, 256), np.float32)
+    points, targets, scores, widths = [], [], [], []
+    with FaceFinder(model_path) as finder, tempfile.TemporaryDirectory(prefix="sdvae-photo-table-") as tmp:
+        for r in range(faces):
+            rng = np.random.default_rng([PHOTO_SEED, r])
+            ident = rng.normal(0, 0.8, model.num_identities).astype(np.float32)
+            expr = np.clip(rng.normal(0, EXPRESSION_SD, model.num_expressions), 0, 1).astype(np.float32)
+            euler = [rng.uniform(-25, 25), rng.uniform(-12, 12), rng.uniform(-6, 6)]
+            rot = Rotation.from_euler("yxz", euler, degrees=True).as_matrix()
+            t = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), -rng.uniform(40, 60)])
+            focal_mm = float(rng.uniform(35, 85))
+            cam = Camera.for_picture(size, size, focal_mm)
+            t[2] *= focal_mm / 50.0  # the face keeps about its size in the picture
+            v_cam = np.asarray(model.vertices(ident, expr), np.float64) @ rot.T + t
+            scene = cycles_scene(model, v_cam, cam, zero_map, rng, seed=r)
+            picture = render(scene, Path(tmp) / f"face{r}.png")
+            px = finder.landmarks_px(picture)
+            target = project(v_cam[ids], cam)
+            progress(f"render {r + 1}/{faces}: " + ("no face" if px is None else "ok"))
+            if px is None:
+                continue
+            scores.append(finder.score(picture))
+            widths.append(float(np.ptp(target[:, 0])))
+            targets.append(target)
+            points.append(px)
+        path = finder.model_path
+    if len(points) < faces // 2:
+        raise SystemExit(f"MediaPipe found a face on only {len(points)} of {faces} renders: the renderer is broken")
+    points, targets = np.array(points), np.array(targets)
+    idx, weights = solve_weights(points, targets)
+    fitted = np.einsum("kj,rkjd->rkd", weights, points[:, idx])
+    resid = np.linalg.norm(fitted - targets, axis=2) / np.array(widths)[:, None]  # in face widths
+    return {
+        "about": "MediaPipe Face Landmarker's 478 points -> ICT-FaceKit's 68 Multi-PIE landmark vertices, for "
+        "photos; each landmark = sum(weights[k][j] * point[mediapipe_indices[k][j]]) in the picture. Built by "
+        "scripts/build_landmark_table.py --photo from Cycles renders of ICT faces with eyes and eyebrows.",
+        "landmark_vertices": ids.tolist(),
+        "mediapipe_indices": idx.astype(int).tolist(),
+        "weights": np.round(weights, 6).tolist(),
+        "model_landmarks_cm": np.round(model.neutral_cm[ids].astype(np.float64), 5).tolist(),
+        "meta": {
+            "face_model": model.name,
+            "mediapipe_model_sha256": sha256_of(path),
+            "size_px": size,
+            "renders": len(points),
+            "seed": PHOTO_SEED,
+            "detector_score_min": round(float(min(scores)), 4),
+            "fit_residual_face_widths_median": round(float(np.median(resid)), 4),
+            "fit_residual_face_widths_p90": round(float(np.percentile(resid, 90)), 4),
+        },
+    }
+
+
 class _Reference:
     """What `frontal_view` reads of a table: the landmark layout it frames."""
 
@@ -147,19 +223,30 @@ def to_json(table: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from sdvae_addon.fit.landmarks import TABLE_PATH
+    from sdvae_addon.fit.landmarks import PHOTO_TABLE_PATH, TABLE_PATH
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(TABLE_PATH), help="where to write the table (default: the committed one)")
+    ap.add_argument("--photo", action="store_true", help="the photo table, from Cycles renders (about 8 minutes)")
+    ap.add_argument("--faces", type=int, help=f"renders (default {FACES}; {PHOTO_FACES} with --photo)")
+    ap.add_argument("--out", help="where to write the table (default: the committed one)")
     ap.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive (default: the search order)")
     ap.add_argument("--mediapipe-model", metavar="PATH", help="face_landmarker.task (default: the search order)")
     args = ap.parse_args(argv)
-    table = build(args.ict_facekit, args.mediapipe_model)
-    with atomic_path(args.out) as tmp:
+    out = args.out or str(PHOTO_TABLE_PATH if args.photo else TABLE_PATH)
+    if args.photo:
+        table = build_photo(args.ict_facekit, args.mediapipe_model, args.faces or PHOTO_FACES)
+    else:
+        table = build(args.ict_facekit, args.mediapipe_model, faces=args.faces or FACES)
+    with atomic_path(out) as tmp:
         tmp.write_text(to_json(table))
     meta = table["meta"]
-    print(f"{args.out}: 68 landmarks from {meta['renders']} renders; in the picture the table is "
-          f"{meta['fit_residual_mm_median']} mm off (median; p90 {meta['fit_residual_mm_p90']} mm)")  # fmt: skip
+    if args.photo:
+        print(f"{out}: 68 landmarks from {meta['renders']} renders; in the picture the table is "
+              f"{meta['fit_residual_face_widths_median']:.2%} of the face's width off (median; p90 "
+              f"{meta['fit_residual_face_widths_p90']:.2%})")  # fmt: skip
+    else:
+        print(f"{out}: 68 landmarks from {meta['renders']} renders; in the picture the table is "
+              f"{meta['fit_residual_mm_median']} mm off (median; p90 {meta['fit_residual_mm_p90']} mm)")  # fmt: skip
     return 0
 
 

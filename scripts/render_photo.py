@@ -43,17 +43,27 @@ def main() -> int:
     scene = bpy.context.scene
     verts = d["vertices_cm"].astype(np.float64)
     cv, off = d["corner_verts"].astype(np.int64), d["poly_offsets"].astype(np.int64)
-    polys = [cv[a:b].tolist() for a, b in zip(off[:-1], off[1:], strict=True)]
+    keep = ~d["hidden_polygons"] if "hidden_polygons" in d else np.ones(len(off) - 1, bool)
+    corner_keep = np.repeat(keep, np.diff(off))
+    polys = [cv[a:b].tolist() for a, b, k in zip(off[:-1], off[1:], keep, strict=True) if k]
+    off = np.concatenate([[0], np.cumsum(np.diff(off)[keep])])
     mesh = bpy.data.meshes.new("face")
     mesh.from_pydata(verts.tolist(), [], polys)
     uv = mesh.uv_layers.new(name="UVMap")
-    uv.data.foreach_set("uv", d["uvs"][d["corner_uvs"]].astype(np.float32).ravel())
+    corner_uv = d["uvs"][d["corner_uvs"]][corner_keep]
+    uv.data.foreach_set("uv", corner_uv.astype(np.float32).ravel())
     mesh.polygons.foreach_set("use_smooth", np.ones(len(polys), bool))
-    # polygons whose UVs leave the unit tile (eyes, teeth, mouth socket) get a plain material
-    corner_uv = d["uvs"][d["corner_uvs"]]
+    # polygons whose UVs leave the unit tile (eyes, teeth, mouth socket) get a plain material, the eyeballs and
+    # lashes (where the scene gives their colours) one that reads the vertex colours
     outside = (corner_uv < 0).any(1) | (corner_uv > 1).any(1)
-    poly_out = np.add.reduceat(outside.astype(np.int64), off[:-1]) > 0
-    mesh.polygons.foreach_set("material_index", poly_out.astype(np.int32))
+    material = (np.add.reduceat(outside.astype(np.int64), off[:-1]) > 0).astype(np.int32)
+    if "vertex_rgb" in d:
+        material[d["eye_polygons"][keep]] = 2
+        colours = mesh.color_attributes.new("eyes", "FLOAT_COLOR", "POINT")
+        rgba = np.ones((len(verts), 4), np.float32)
+        rgba[:, :3] = d["vertex_rgb"]
+        colours.data.foreach_set("color", rgba.ravel())
+    mesh.polygons.foreach_set("material_index", material)
     ob = bpy.data.objects.new("face", mesh)
     scene.collection.objects.link(ob)
     group = ob.vertex_groups.new(name="skin")
@@ -88,6 +98,15 @@ def main() -> int:
     plain.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.35, 0.3, 0.28, 1.0)
     mesh.materials.append(skin)
     mesh.materials.append(plain)
+    eyes = bpy.data.materials.new("eyes")
+    eyes.use_nodes = True
+    en = eyes.node_tree
+    attr = en.nodes.new("ShaderNodeVertexColor")
+    attr.layer_name = "eyes"
+    principled = en.nodes["Principled BSDF"]
+    principled.inputs["Roughness"].default_value = 0.15  # a wet eye: a highlight, as in photos
+    en.links.new(attr.outputs["Color"], principled.inputs["Base Color"])
+    mesh.materials.append(eyes)
 
     sun_data = bpy.data.lights.new("sun", "SUN")
     sun_data.energy = float(d["sun_strength"])

@@ -122,7 +122,8 @@ def _eval_image(args) -> int:
     from .evaluate_image import ImageEvalConfig, evaluate_photo_fits
 
     cfg = ImageEvalConfig(cases=args.cases, sampled_cases=args.sampled_cases, seed=args.seed, corpus=args.corpus,
-                          photos=args.photos)  # fmt: skip
+                          photos=args.photos, landmark_table=args.landmark_table,
+                          eyes_and_brows=not args.bare_renders)  # fmt: skip
     report = evaluate_photo_fits(cfg, checkpoint=args.checkpoint, mediapipe_model=args.mediapipe_model,
                                  progress=_printer())  # fmt: skip
     out = Path(args.out)
@@ -218,6 +219,14 @@ def add_parsers(sub, whole) -> None:
         "--photos", metavar="DIR", help="image: real photos to fit end to end (default ../shared/assets/photos)"
     )
     p.add_argument("--mediapipe-model", metavar="FILE", help="image: face_landmarker.task (default: installed)")
+    p.add_argument("--landmark-table", metavar="FILE",
+                   help="image: a MediaPipe -> 68 landmark table (default: the photo table, "
+                   "sdvae_addon/fit/mediapipe_to_ict68_photo.json)")  # fmt: skip
+    p.add_argument(
+        "--bare-renders",
+        action="store_true",
+        help="image: render the faces without eyes, eyebrows and lips (the renders before they had them)",
+    )
     p.add_argument(
         "--sampled-cases",
         type=whole(0),

@@ -36,6 +36,8 @@ class ImageEvalConfig:
     size_px: int = 512
     samples: int = 24  # Cycles samples per pixel (no denoiser: it would smooth the wrinkles away)
     render_levels: int = 2
+    eyes_and_brows: bool = True  # eyeballs with an iris, eyebrows and lips in the renders (`photo_scene`)
+    landmark_table: str | None = None  # the photo fit's MediaPipe -> 68 table; None: the photo table
     pca_latent: int = 128
     # corpus TRAIN identities (x their 20 expressions) the PCA basis is fitted on; None: all of them (up to
     # baselines.CORPUS_PCA_MAPS maps), the data the checkpoint was trained on (16 identities made a baseline that
@@ -85,6 +87,27 @@ def render(scene: dict, out_png: Path) -> np.ndarray:
     return load_rgb(out_png)
 
 
+def cycles_scene(model, v_cam, camera, map_mm, rng, samples: int = 24, levels: int = 2, seed: int = 0,
+                 eyes_and_brows: bool = True) -> dict:  # fmt: skip
+    """The scene dict `scripts/render_photo.py` renders: a face (camera-space vertices, cm) with a detail map,
+    a skin albedo texture (with eyes, brows and lips: `photo_scene`), a random soft sun and a uniform world."""
+    from . import photo_scene
+
+    towards = np.array([rng.choice([-1, 1]) * rng.uniform(0.4, 0.9), rng.uniform(0.2, 0.7), 1.0])
+    topo = model.topology
+    scene = {
+        "vertices_cm": v_cam, "corner_verts": topo.corner_verts, "poly_offsets": topo.poly_offsets,
+        "uvs": topo.uvs, "corner_uvs": topo.corner_uvs, "skin_weights": model.skin_mask(),
+        "map_mm": map_mm, "albedo": albedo_texture(rng), "levels": levels,
+        "focal_px": camera.focal_px, "width": camera.width, "height": camera.height,
+        "sun_direction": towards / np.linalg.norm(towards), "sun_strength": rng.uniform(2.5, 3.5),
+        "sun_angle_deg": 10.0, "world_rgb": np.full(3, rng.uniform(0.2, 0.35)), "samples": samples, "seed": seed,
+    }  # fmt: skip
+    if eyes_and_brows:
+        scene.update(photo_scene.appearance(model, scene["albedo"], rng))
+    return scene
+
+
 def make_case(model, corpus, k: int, cfg: ImageEvalConfig, detail_model=None) -> dict:
     """The truth and the Cycles scene of case k (with `detail_model`: its decoded map of a prior sample, at the
     corpus row's expression and age, replaces the corpus map)."""
@@ -111,16 +134,7 @@ def make_case(model, corpus, k: int, cfg: ImageEvalConfig, detail_model=None) ->
     v = np.asarray(model.vertices(identity.astype(np.float32), code.astype(np.float32)), np.float64)
     v_cam = v @ rot.T + t
     cam = Camera.for_picture(cfg.size_px, cfg.size_px)
-    towards = np.array([rng.choice([-1, 1]) * rng.uniform(0.4, 0.9), rng.uniform(0.2, 0.7), 1.0])
-    topo = model.topology
-    scene = {
-        "vertices_cm": v_cam, "corner_verts": topo.corner_verts, "poly_offsets": topo.poly_offsets,
-        "uvs": topo.uvs, "corner_uvs": topo.corner_uvs, "skin_weights": model.skin_mask(),
-        "map_mm": detail, "albedo": albedo_texture(rng), "levels": cfg.render_levels,
-        "focal_px": cam.focal_px, "width": cam.width, "height": cam.height,
-        "sun_direction": towards / np.linalg.norm(towards), "sun_strength": rng.uniform(2.5, 3.5),
-        "sun_angle_deg": 10.0, "world_rgb": np.full(3, rng.uniform(0.2, 0.35)), "samples": cfg.samples, "seed": k,
-    }  # fmt: skip
+    scene = cycles_scene(model, v_cam, cam, detail, rng, cfg.samples, cfg.render_levels, k, cfg.eyes_and_brows)
     truth = {"row": row, "identity_index": int(corpus.identity[row]), "expression_index": int(corpus.expression[row]),
              "age_years": float(corpus.age[row]), "map_mm": detail, "identity": identity, "code": code,
              "rotation": rot, "translation_cm": t, "vertices_cam": v_cam, "camera": cam,
@@ -162,7 +176,8 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
             t0 = time.perf_counter()
             rgb = render(case["scene"], Path(tmp) / f"case{k}.png")
             t_render = time.perf_counter() - t0
-            fit = fit_photo(rgb, PhotoFitConfig(mediapipe_model=mediapipe_model), model=model, detail_model=dm)
+            fit = fit_photo(rgb, PhotoFitConfig(mediapipe_model=mediapipe_model, landmark_table=cfg.landmark_table),
+                            model=model, detail_model=dm)  # fmt: skip
             pca_fit = fit_shading_pca(fit.problem, pca, n_train)
             vis = visible_texels(fit.problem, dm.size) & (face > 0.5)
             gt = truth["map_mm"]

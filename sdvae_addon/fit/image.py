@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputFileError, LandmarkError, MissingDependencyError, ShapeError
-from .landmarks import LandmarkTable, load_landmark_table
+from .landmarks import PHOTO_TABLE_PATH, LandmarkTable, load_landmark_table
 from .mediapipe_model import NUM_POINTS, locate_face_landmarker, mediapipe_missing_message
 
 log = logging.getLogger(__name__)
@@ -163,7 +163,7 @@ class PhotoLandmarker:
     def __init__(self, model_path: str | os.PathLike | None = None, table: LandmarkTable | None = None,
                  min_face_px: float = MIN_FACE_PX, min_score: float = 0.3, video: bool = False):  # fmt: skip
         self.model_path = locate_face_landmarker(model_path)
-        self.table = table or load_landmark_table()
+        self.table = table or load_landmark_table(PHOTO_TABLE_PATH)
         self.min_face_px = float(min_face_px)
         self.min_score = float(min_score)
         self.video = bool(video)

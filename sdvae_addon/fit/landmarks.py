@@ -32,7 +32,8 @@ from .raycast import first_hits_along_minus_z
 
 log = logging.getLogger(__name__)
 
-TABLE_PATH = Path(__file__).with_name("mediapipe_to_ict68.json")
+TABLE_PATH = Path(__file__).with_name("mediapipe_to_ict68.json")  # scans: grey renders, frontal
+PHOTO_TABLE_PATH = Path(__file__).with_name("mediapipe_to_ict68_photo.json")  # photos: eyes, brows, any pose
 NUM_LANDMARKS = 68
 SIZE_PX = 512
 SEARCH_SIZE_PX = 256  # the search views only give the pose: half the render time of 512²

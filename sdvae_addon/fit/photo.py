@@ -19,6 +19,7 @@ from ..paths import atomic_path, atomic_write_text
 from .image import PhotoFace, PhotoLandmarker, exif_focal, expression_from_blendshapes, load_rgb
 from .image_fit import DEFAULT_FOCAL_MM, Camera, LandmarkFit, fit_landmarks_2d, posed_vertices, project
 from .image_light import Lighting, fit_lighting, shade, vertex_normals
+from .landmarks import load_landmark_table
 from .shading import ShadingConfig, ShadingFit, ShadingProblem
 
 FILES = {"params": "params.json", "report": "report.json", "mesh": "fitted.obj", "overlay": "overlay.png",
@@ -33,6 +34,7 @@ class PhotoFitConfig:
     iterations: int = 60  # LBFGS iterations per shape round
     min_face_px: float = 100.0
     mediapipe_model: str | None = None
+    landmark_table: str | None = None  # a MediaPipe -> 68 table file; None: landmarks.PHOTO_TABLE_PATH
     detail: bool = True  # False: stop after the light (the detail map is zero)
     shading: ShadingConfig = ShadingConfig()
 
@@ -87,7 +89,8 @@ def fit_photo(
     times["load"] = time.perf_counter() - t0
     stage("landmarks", 0.0)
     t0 = time.perf_counter()
-    with PhotoLandmarker(config.mediapipe_model, min_face_px=config.min_face_px) as finder:
+    table = load_landmark_table(config.landmark_table) if config.landmark_table else None
+    with PhotoLandmarker(config.mediapipe_model, table=table, min_face_px=config.min_face_px) as finder:
         face = finder(rgb, what)
     times["landmarks"] = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -45,6 +45,9 @@ class ShadingConfig:
     # rendered by this module's own shading: 2000 halved the zero map's error, 20000 quartered it)
     fit_age: bool = True
     seed: int = 0
+    # leave out the eyebrows, the lips and the lash line (`hair_and_lips`): albedo edges, not relief, that
+    # differences of neighbours do not cancel
+    skin_only: bool = True
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -101,6 +104,48 @@ def _face_subset(model, levels: int):
     return sub, rows, sub_topo, CornerIndex.of(sub_topo), skin, uv
 
 
+# UV margins of what `hair_and_lips` leaves out (UV units; on the forehead 0.01 is about 4 mm)
+BROW_ABOVE_UV, BROW_BELOW_UV, BROW_BEYOND_UV = 0.012, 0.05, 0.02
+LIP_MARGIN_UV, LASH_MARGIN_UV = 0.012, 0.012
+
+
+def _segment_distance(points: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Distance of each uv (N, 2) to a polyline (K, 2)."""
+    best = np.full(len(uv), np.inf)
+    for a, b in zip(points[:-1], points[1:], strict=True):
+        ab = b - a
+        t = np.clip(((uv - a) @ ab) / (ab @ ab), 0, 1)
+        best = np.minimum(best, np.linalg.norm(uv - a - t[:, None] * ab, axis=1))
+    return best
+
+
+def hair_and_lips(model, uv: np.ndarray) -> np.ndarray:
+    """(N,) bool: the UVs that show eyebrows, lips or the lash line in a photo, placed from the model's 68
+    landmarks (their UVs): a band from just above each brow's landmark line (the brow's upper edge) to 0.05 below
+    it, reaching 0.02 past its ends; the outer lip contour grown by 0.012; 0.012 around each eye's contour."""
+    from matplotlib.path import Path as PolyPath
+
+    lm = model.topology.vertex_uvs(model.num_vertices)[model.landmark_vertices].astype(np.float64)
+    uv = np.nan_to_num(np.asarray(uv, np.float64), nan=-1.0)
+    out = np.zeros(len(uv), bool)
+    for sl in (slice(17, 22), slice(22, 27)):
+        brow = lm[sl][np.argsort(lm[sl][:, 0])]
+        line_v = np.interp(uv[:, 0], brow[:, 0], brow[:, 1])
+        along = (uv[:, 0] > brow[0, 0] - BROW_BEYOND_UV) & (uv[:, 0] < brow[-1, 0] + BROW_BEYOND_UV)
+        out |= along & (uv[:, 1] < line_v + BROW_ABOVE_UV) & (uv[:, 1] > line_v - BROW_BELOW_UV)
+    lips = PolyPath(lm[48:60]).contains_points(uv)
+    out |= lips | (_segment_distance(np.vstack([lm[48:60], lm[48:49]]), uv) < LIP_MARGIN_UV)
+    for eye in (slice(36, 42), slice(42, 48)):
+        ring = np.vstack([lm[eye], lm[eye][:1]])
+        out |= PolyPath(ring).contains_points(uv) | (_segment_distance(ring, uv) < LASH_MARGIN_UV)
+    return out
+
+
+@functools.lru_cache(maxsize=2)
+def _non_skin(model, levels: int) -> np.ndarray:
+    return hair_and_lips(model, _face_subset(model, levels)[5])
+
+
 def build_problem(model, verts_cam: np.ndarray, lighting: Lighting, rgb: np.ndarray, camera: Camera,
                   config: ShadingConfig = ShadingConfig()) -> ShadingProblem:  # fmt: skip
     """The fixed side of eq. 15 for a posed face: verts_cam (V, 3) coarse vertices in camera space (cm), the light
@@ -116,6 +161,8 @@ def build_problem(model, verts_cam: np.ndarray, lighting: Lighting, rgb: np.ndar
     albedo = np.stack([sub.apply_weights(albedo[:, c])[rows] for c in range(3)], 1).astype(np.float64)
     in_tile = np.isfinite(uv).all(1) & (uv >= 0).all(1) & (uv <= 1).all(1)
     usable = visible & used & ~border & in_tile & (skin > 0.5)
+    if config.skin_only:
+        usable &= ~_non_skin(model, config.levels)
     target = srgb_to_linear(sample_bilinear(rgb.astype(np.float64) / 255.0, project(base, camera)))
     cv = topo.corner_verts.astype(np.int64)
     nxt = np.roll(cv.reshape(-1, 4), -1, axis=1).ravel()  # Catmull-Clark: every subdivided polygon is a quad

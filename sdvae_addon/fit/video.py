@@ -223,9 +223,11 @@ def append_record(path: Path, record: dict) -> None:
 
 def _inputs_hash(info: VideoInfo, config: TrackConfig, model_path: Path, first: int, last: int) -> str:
     from ..farm.manifest import inputs_hash
+    from .landmarks import PHOTO_TABLE_PATH
 
     return inputs_hash(format=FORMAT, video=sha256_file(info.path), mediapipe=sha256_file(model_path),
-                       first=first, last=last, config=config.inputs())  # fmt: skip
+                       table=sha256_file(PHOTO_TABLE_PATH), first=first, last=last,
+                       config=config.inputs())  # fmt: skip
 
 
 def same_face(last: dict, centre_px: np.ndarray, width_px: float) -> bool:

@@ -1,0 +1,90 @@
+"""The README's strip of photo fits: `fit-image` on the shared photos, each overlay cropped to the face.
+
+    .venv/bin/python scripts/photo_overlays.py [--photos DIR] [--out docs/images/fit_image_overlays.jpg]
+        [--detail-out docs/images/fit_image_detail.jpg]
+
+Each panel: the fitted face shaded by its SH light (grey albedo) over the photo, MediaPipe's landmarks through the
+photo table in green, the fitted model's in red (`photo.render_overlay`), cropped to a square around the
+landmarks and scaled to 300 px. Photos whose face is too small (the astronaut's) are left out. The detail picture:
+the Obama portrait fitted with its details: the overlay, the eq. 15 residual per vertex (`photo.residual_picture`)
+and the fitted map (UV space, ±0.1 mm, forehead up).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+PHOTOS = ("obama_official_portrait.jpg", "biden_official_portrait.jpg", "gray_frontal_mccartney_1964.jpg",
+          "gray_threequarter_lennon_1964.jpg", "group_obama_biden.jpg")  # fmt: skip
+PANEL_PX = 300
+
+
+def main(argv=None) -> int:
+    from PIL import Image
+
+    from sdvae_addon.facemodel.ict import load_ict
+    from sdvae_addon.fit.photo import PhotoFitConfig, fit_photo, render_overlay, residual_picture
+    from sdvae_addon.paths import atomic_path
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--photos", default=str(ROOT.parent / "shared" / "assets" / "photos"))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "images" / "fit_image_overlays.jpg"))
+    ap.add_argument("--detail-out", default=str(ROOT / "docs" / "images" / "fit_image_detail.jpg"))
+    args = ap.parse_args(argv)
+    model = load_ict()
+    panels = []
+    for name in PHOTOS:
+        fit = fit_photo(Path(args.photos) / name, PhotoFitConfig(detail=False), model=model)
+        picture = render_overlay(fit, model.topology.triangles())
+        lm = fit.face.landmarks_px
+        centre = (lm.min(0) + lm.max(0)) / 2 - [0, 0.1 * np.ptp(lm[:, 1])]
+        half = 0.75 * max(np.ptp(lm[:, 0]), np.ptp(lm[:, 1]))
+        box = [int(round(c)) for c in (centre[0] - half, centre[1] - half, centre[0] + half, centre[1] + half)]
+        panels.append(Image.fromarray(picture).crop(box).resize((PANEL_PX, PANEL_PX), Image.LANCZOS))
+        print(f"{name}: landmark RMSE {fit.landmark_fit.rmse_px:.2f} px", file=sys.stderr)
+    strip = Image.new("RGB", (PANEL_PX * len(panels), PANEL_PX))
+    for i, p in enumerate(panels):
+        strip.paste(p, (PANEL_PX * i, 0))
+    with atomic_path(args.out) as tmp:
+        strip.save(tmp, format="JPEG", quality=88)
+    print(f"wrote {args.out}", file=sys.stderr)
+
+    fit = fit_photo(Path(args.photos) / PHOTOS[0], PhotoFitConfig(), model=model)
+    box = _face_box(fit.face.landmarks_px)
+    side = 440
+    parts = [Image.fromarray(render_overlay(fit, model.topology.triangles())).crop(box),
+             Image.fromarray(residual_picture(fit)).crop(box)]  # fmt: skip
+    parts = [p.resize((380, side), Image.LANCZOS) for p in parts]
+    m = np.clip(fit.detail.map_mm[::-1] / 0.1 * 127.5 + 127.5, 0, 255).astype(np.uint8)  # row 0 = v 0: flip
+    parts.append(Image.fromarray(m).convert("RGB").resize((side, side), Image.LANCZOS))
+    out = Image.new("RGB", (sum(p.width for p in parts) + 2 * (len(parts) - 1), side), "white")
+    x = 0
+    for p in parts:
+        out.paste(p, (x, 0))
+        x += p.width + 2
+    with atomic_path(args.detail_out) as tmp:
+        out.save(tmp, format="JPEG", quality=88)
+    d = fit.report["detail"]
+    print(f"wrote {args.detail_out}: map {d['map_rms_mm']:.3f} mm RMS, age {d['age_years']:.0f}, pair residual "
+          f"{d['pair_mse_zero']:.3e} -> {d['pair_mse_fit']:.3e}", file=sys.stderr)  # fmt: skip
+    return 0
+
+
+def _face_box(lm: np.ndarray) -> list[int]:
+    """A box 380:440 around the landmarks, reaching up to the forehead."""
+    cx, top, bottom = (lm[:, 0].min() + lm[:, 0].max()) / 2, lm[:, 1].min(), lm[:, 1].max()
+    h = 1.55 * (bottom - top)
+    w = h * 380 / 440
+    y0 = bottom + 0.12 * (bottom - top) - h
+    return [int(round(v)) for v in (cx - w / 2, y0, cx + w / 2, y0 + h)]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
