@@ -2,6 +2,10 @@
 
     .venv/bin/python scripts/photo_overlays.py [--photos DIR] [--out docs/images/fit_image_overlays.jpg]
         [--detail-out docs/images/fit_image_detail.jpg]
+    .venv/bin/python scripts/photo_overlays.py --track DIR [--out docs/images/track_overlay.jpg]
+
+With `--track DIR` (a folder `track` wrote): frames 95, 120, 140 and 158 of its overlay.mp4, each cropped to
+260 × 220 px around that frame's landmarks.
 
 Each panel: the fitted face shaded by its SH light (grey albedo) over the photo, MediaPipe's landmarks through the
 photo table in green, the fitted model's in red (`photo.render_overlay`), cropped to a square around the
@@ -24,6 +28,39 @@ sys.path.insert(0, str(ROOT))
 PHOTOS = ("obama_official_portrait.jpg", "biden_official_portrait.jpg", "gray_frontal_mccartney_1964.jpg",
           "gray_threequarter_lennon_1964.jpg", "group_obama_biden.jpg")  # fmt: skip
 PANEL_PX = 300
+TRACK_FRAMES = (95, 120, 140, 158)
+TRACK_OUT = ROOT / "docs" / "images" / "track_overlay.jpg"
+
+
+def track_strip(folder: Path, out: Path) -> int:
+    import json
+
+    import cv2
+    from PIL import Image
+
+    from sdvae_addon.paths import atomic_path
+
+    first = json.loads((folder / "report.json").read_text())["frames"][0]
+    records = {r["frame"]: r for r in map(json.loads, (folder / "landmarks.jsonl").read_text().splitlines())}
+    video = cv2.VideoCapture(str(folder / "overlay.mp4"))
+    panels = []
+    for f in TRACK_FRAMES:
+        video.set(cv2.CAP_PROP_POS_FRAMES, f - first)
+        ok, bgr = video.read()
+        if not ok or not records.get(f, {}).get("found"):
+            raise SystemExit(f"frame {f} is not in {folder} or has no face")
+        lm = np.asarray(records[f]["landmarks_px"])
+        h, w = bgr.shape[:2]
+        cx, cy = np.clip(lm.mean(0), [130, 120], [w - 130, h - 100])  # the box stays inside the frame
+        box = [int(round(v)) for v in (cx - 130, cy - 120, cx + 130, cy + 100)]
+        panels.append(Image.fromarray(bgr[..., ::-1]).crop(box))
+    strip = Image.new("RGB", (260 * len(panels), 220))
+    for i, p in enumerate(panels):
+        strip.paste(p, (260 * i, 0))
+    with atomic_path(out) as tmp:
+        strip.save(tmp, format="JPEG", quality=88)
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -37,7 +74,10 @@ def main(argv=None) -> int:
     ap.add_argument("--photos", default=str(ROOT.parent / "shared" / "assets" / "photos"))
     ap.add_argument("--out", default=str(ROOT / "docs" / "images" / "fit_image_overlays.jpg"))
     ap.add_argument("--detail-out", default=str(ROOT / "docs" / "images" / "fit_image_detail.jpg"))
+    ap.add_argument("--track", metavar="DIR", help="compose the track strip from this track folder instead")
     args = ap.parse_args(argv)
+    if args.track:
+        return track_strip(Path(args.track), Path(args.out if args.out != ap.get_default("out") else TRACK_OUT))
     model = load_ict()
     panels = []
     for name in PHOTOS:
