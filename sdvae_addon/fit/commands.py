@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -124,6 +125,8 @@ def _eval_image(args) -> int:
     cfg = ImageEvalConfig(cases=args.cases, sampled_cases=args.sampled_cases, seed=args.seed, corpus=args.corpus,
                           photos=args.photos, landmark_table=args.landmark_table,
                           eyes_and_brows=not args.bare_renders)  # fmt: skip
+    if args.effective_pairs is not None:
+        cfg = dataclasses.replace(cfg, shading=dataclasses.replace(cfg.shading, effective_pairs=args.effective_pairs))
     report = evaluate_photo_fits(cfg, checkpoint=args.checkpoint, mediapipe_model=args.mediapipe_model,
                                  progress=_printer())  # fmt: skip
     out = Path(args.out)
@@ -222,6 +225,9 @@ def add_parsers(sub, whole) -> None:
     p.add_argument("--landmark-table", metavar="FILE",
                    help="image: a MediaPipe -> 68 landmark table (default: the photo table, "
                    "sdvae_addon/fit/mediapipe_to_ict68_photo.json)")  # fmt: skip
+    p.add_argument("--effective-pairs", type=float, metavar="N",
+                   help="image: the detail step's n_eff, what the shading pairs weigh against the prior (default "
+                   "20000)")  # fmt: skip
     p.add_argument(
         "--bare-renders",
         action="store_true",

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputFileError, MissingDependencyError
+from .shading import ShadingConfig
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "render_photo.py"
 PHOTOS = Path(__file__).resolve().parents[3] / "shared" / "assets" / "photos"
@@ -45,6 +46,7 @@ class ImageEvalConfig:
     pca_identities: int | None = None
     corpus: str = "data/corpus"
     photos: str | None = None  # folder of real photos to fit end to end (None: ../shared/assets/photos)
+    shading: ShadingConfig = ShadingConfig()  # the detail step's settings (every fit of the evaluation)
 
 
 def _rmse(a, b, mask) -> float | None:
@@ -176,15 +178,16 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
             t0 = time.perf_counter()
             rgb = render(case["scene"], Path(tmp) / f"case{k}.png")
             t_render = time.perf_counter() - t0
-            fit = fit_photo(rgb, PhotoFitConfig(mediapipe_model=mediapipe_model, landmark_table=cfg.landmark_table),
-                            model=model, detail_model=dm)  # fmt: skip
-            pca_fit = fit_shading_pca(fit.problem, pca, n_train)
+            photo_cfg = PhotoFitConfig(mediapipe_model=mediapipe_model, landmark_table=cfg.landmark_table,
+                                       shading=cfg.shading)  # fmt: skip
+            fit = fit_photo(rgb, photo_cfg, model=model, detail_model=dm)
+            pca_fit = fit_shading_pca(fit.problem, pca, n_train, cfg.shading)
             vis = visible_texels(fit.problem, dm.size) & (face > 0.5)
             gt = truth["map_mm"]
             zero = np.zeros_like(gt)
             rows = {"zero": _rmse(zero, gt, vis), "pca128": _rmse(pca_fit.map_mm, gt, vis),
                     "sdvae": _rmse(fit.detail.map_mm, gt, vis)}  # fmt: skip
-            oracle = _true_geometry_fits(model, truth, rgb, dm, pca, n_train, fit.age_years)
+            oracle = _true_geometry_fits(model, truth, rgb, dm, pca, n_train, fit.age_years, cfg.shading)
             ovis = oracle["visible"] & (face > 0.5)
             rows_oracle = {"zero": _rmse(zero, gt, ovis), "pca128": _rmse(oracle["pca128"], gt, ovis),
                            "sdvae": _rmse(oracle["sdvae"], gt, ovis)}  # fmt: skip
@@ -214,7 +217,7 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
                 f"landmarks {result['landmark_rmse_px']['fitted']:.2f} px; vertices {result['vertex_rms_mm']:.2f} "
                 f"mm; render {t_render:.0f} s, fit {fit.report['total_s']:.0f} s; on the true large-scale face "
                 + "/".join(f"{rows_oracle[m]:.4f}" for m in ("zero", "pca128", "sdvae")) + " mm")  # fmt: skip
-    photos = photo_runs(Path(cfg.photos) if cfg.photos else PHOTOS, mediapipe_model, model, dm, say)
+    photos = photo_runs(Path(cfg.photos) if cfg.photos else PHOTOS, mediapipe_model, model, dm, say, cfg.shading)
     corpus_cases = [c for c in cases if c["detail_source"] == "corpus test map"]
     sampled_cases = [c for c in cases if c["detail_source"] == "model sample"]
     return {"config": dataclasses.asdict(cfg), "checkpoint": str(dm.source), "cases": corpus_cases,
@@ -222,7 +225,7 @@ def evaluate_photo_fits(cfg: ImageEvalConfig = ImageEvalConfig(), checkpoint="de
             "sampled_summary": _summary(sampled_cases) if sampled_cases else None, "photos": photos}  # fmt: skip
 
 
-def _true_geometry_fits(model, truth, rgb, dm, pca, n_train, age_years) -> dict:
+def _true_geometry_fits(model, truth, rgb, dm, pca, n_train, age_years, shading: ShadingConfig) -> dict:
     """A diagnostic: the detail step on the TRUE large-scale face (light fitted on it), which separates the
     detail step's own error from the large-scale fit's misregistration."""
     from .image_light import fit_lighting
@@ -231,13 +234,13 @@ def _true_geometry_fits(model, truth, rgb, dm, pca, n_train, age_years) -> dict:
 
     v, cam = truth["vertices_cam"], truth["camera"]
     light = fit_lighting(v, model.topology.triangles(), rgb, cam, face_vertices(model))
-    problem = build_problem(model, v, light, rgb, cam)
-    sd = fit_shading_sdvae(problem, dm, truth["code"], age_years)
-    pc = fit_shading_pca(problem, pca, n_train)
+    problem = build_problem(model, v, light, rgb, cam, shading)
+    sd = fit_shading_sdvae(problem, dm, truth["code"], age_years, shading)
+    pc = fit_shading_pca(problem, pca, n_train, shading)
     return {"sdvae": sd.map_mm, "pca128": pc.map_mm, "visible": visible_texels(problem, dm.size)}
 
 
-def photo_runs(folder: Path, mediapipe_model, model, dm, say) -> list[dict]:
+def photo_runs(folder: Path, mediapipe_model, model, dm, say, shading: ShadingConfig = ShadingConfig()) -> list[dict]:
     """fit-image end to end (fit and write) on every picture of a folder: success or the error, and the times."""
     from ..errors import SdvaeError
     from .photo import PhotoFitConfig, fit_photo, write_photo_fit
@@ -251,7 +254,8 @@ def photo_runs(folder: Path, mediapipe_model, model, dm, say) -> list[dict]:
         t0 = time.perf_counter()
         try:
             with tempfile.TemporaryDirectory() as tmp:
-                fit = fit_photo(p, PhotoFitConfig(mediapipe_model=mediapipe_model), model=model, detail_model=dm)
+                fit = fit_photo(p, PhotoFitConfig(mediapipe_model=mediapipe_model, shading=shading), model=model,
+                                detail_model=dm)  # fmt: skip
                 write_photo_fit(fit, tmp, model=model)
             r = fit.report
             row = {"photo": p.name, "ok": True, "total_s": time.perf_counter() - t0, "cpu_s": r["cpu_s"],
