@@ -135,23 +135,31 @@ def build(ict_path=None, model_path=None, size_px: int | None = None, faces: int
     }
 
 
-def build_photo(ict_path=None, model_path=None, faces: int = PHOTO_FACES, progress=print) -> dict:
+def photo_renders(model, model_path=None, faces: int = PHOTO_FACES, cache: Path | None = None, progress=print):
+    """The photo table's renders and MediaPipe on them: a list of (points (478, 2) px, projections of the face
+    part's vertices (F, 2) px, detector score), None where MediaPipe found no face. `cache`: a folder that keeps
+    each render's result (face{r}.npz) so that a rebuild does not render again."""
     import tempfile
 
     from scipy.spatial.transform import Rotation
 
-    from sdvae_addon.facemodel.ict import load_ict
     from sdvae_addon.fit.evaluate_image import cycles_scene, render
     from sdvae_addon.fit.image_fit import Camera, project
-    from sdvae_addon.fit.mediapipe_model import FaceFinder, sha256_of
+    from sdvae_addon.fit.mediapipe_model import FaceFinder
 
-    model = load_ict(ict_path)
-    ids = model.landmark_vertices.astype(np.int64)
+    a, b = model.parts["face"]
     size = PHOTO_SIZE_PX
     zero_map = np.zeros((256, 256), np.float32)
-    points, targets, scores, widths = [], [], [], []
+    out = []
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
     with FaceFinder(model_path) as finder, tempfile.TemporaryDirectory(prefix="sdvae-photo-table-") as tmp:
         for r in range(faces):
+            stored = None if cache is None else cache / f"face{r}.npz"
+            if stored is not None and stored.is_file():
+                d = np.load(stored)
+                out.append(None if d["points"].size == 0 else (d["points"], d["projected"], float(d["score"])))
+                continue
             rng = np.random.default_rng([PHOTO_SEED, r])
             ident = rng.normal(0, 0.8, model.num_identities).astype(np.float32)
             expr = np.clip(rng.normal(0, EXPRESSION_SD, model.num_expressions), 0, 1).astype(np.float32)
@@ -165,15 +173,31 @@ def build_photo(ict_path=None, model_path=None, faces: int = PHOTO_FACES, progre
             scene = cycles_scene(model, v_cam, cam, zero_map, rng, seed=r)
             picture = render(scene, Path(tmp) / f"face{r}.png")
             px = finder.landmarks_px(picture)
-            target = project(v_cam[ids], cam)
             progress(f"render {r + 1}/{faces}: " + ("no face" if px is None else "ok"))
-            if px is None:
-                continue
-            scores.append(finder.score(picture))
-            widths.append(float(np.ptp(target[:, 0])))
-            targets.append(target)
-            points.append(px)
-        path = finder.model_path
+            item = None if px is None else (px, project(v_cam[a : b + 1], cam), finder.score(picture))
+            if stored is not None:
+                np.savez(stored, points=np.zeros(0) if item is None else item[0],
+                         projected=np.zeros(0) if item is None else item[1],
+                         score=0.0 if item is None else item[2])  # fmt: skip
+            out.append(item)
+    return out
+
+
+def build_photo(ict_path=None, model_path=None, faces: int = PHOTO_FACES, progress=print,
+                cache: Path | None = None) -> dict:  # fmt: skip
+    from sdvae_addon.facemodel.ict import load_ict
+    from sdvae_addon.fit.mediapipe_model import locate_face_landmarker, sha256_of
+
+    model = load_ict(ict_path)
+    ids = model.landmark_vertices.astype(np.int64)
+    a = model.parts["face"][0]
+    size = PHOTO_SIZE_PX
+    found = [x for x in photo_renders(model, model_path, faces, cache, progress) if x is not None]
+    points = [p for p, _, _ in found]
+    targets = [proj[ids - a] for _, proj, _ in found]
+    scores = [s for _, _, s in found]
+    widths = [float(np.ptp(t[:, 0])) for t in targets]
+    path = locate_face_landmarker(model_path)
     if len(points) < faces // 2:
         raise SystemExit(f"MediaPipe found a face on only {len(points)} of {faces} renders: the renderer is broken")
     points, targets = np.array(points), np.array(targets)
@@ -229,12 +253,14 @@ def main(argv=None) -> int:
     ap.add_argument("--photo", action="store_true", help="the photo table, from Cycles renders (about 8 minutes)")
     ap.add_argument("--faces", type=int, help=f"renders (default {FACES}; {PHOTO_FACES} with --photo)")
     ap.add_argument("--out", help="where to write the table (default: the committed one)")
+    ap.add_argument("--cache", metavar="DIR", help="--photo: keep each render's points here, and reuse them")
     ap.add_argument("--ict-facekit", metavar="PATH", help="FaceXModel folder or archive (default: the search order)")
     ap.add_argument("--mediapipe-model", metavar="PATH", help="face_landmarker.task (default: the search order)")
     args = ap.parse_args(argv)
     out = args.out or str(PHOTO_TABLE_PATH if args.photo else TABLE_PATH)
     if args.photo:
-        table = build_photo(args.ict_facekit, args.mediapipe_model, args.faces or PHOTO_FACES)
+        table = build_photo(args.ict_facekit, args.mediapipe_model, args.faces or PHOTO_FACES,
+                            cache=Path(args.cache) if args.cache else None)  # fmt: skip
     else:
         table = build(args.ict_facekit, args.mediapipe_model, faces=args.faces or FACES)
     with atomic_path(out) as tmp:
