@@ -81,6 +81,25 @@ def solve_weights(
     return idx, weights
 
 
+def _solve(points: list, targets: list, faces: int):
+    """`solve_weights` over the renders MediaPipe found a face on, and each landmark's distance in px there."""
+    if len(points) < faces // 2:
+        raise SystemExit(f"MediaPipe found a face on only {len(points)} of {faces} renders: the renderer is broken")
+    points, targets = np.array(points), np.array(targets)
+    idx, weights = solve_weights(points, targets)
+    fitted = np.einsum("kj,rkjd->rkd", weights, points[:, idx])
+    return idx, weights, np.linalg.norm(fitted - targets, axis=2)
+
+
+def _rows(ids, idx, weights, landmarks_cm) -> dict:
+    return {
+        "landmark_vertices": ids.tolist(),
+        "mediapipe_indices": idx.astype(int).tolist(),
+        "weights": np.round(weights, 6).tolist(),
+        "model_landmarks_cm": np.round(landmarks_cm, 5).tolist(),
+    }
+
+
 def build(ict_path=None, model_path=None, size_px: int | None = None, faces: int = FACES) -> dict:
     from sdvae_addon.facemodel.ict import load_ict
     from sdvae_addon.fit import landmarks as lm
@@ -107,20 +126,13 @@ def build(ict_path=None, model_path=None, size_px: int | None = None, faces: int
             targets.append(np.stack([(xy[:, 0] + view.half_extent) / scale, (view.half_extent - xy[:, 1]) / scale], 1))
             points.append(px)
         path = finder.model_path
-    if len(points) < faces // 2:
-        raise SystemExit(f"MediaPipe found a face on only {len(points)} of {faces} renders: the renderer is broken")
-    points, targets = np.array(points), np.array(targets)
-    idx, weights = solve_weights(points, targets)
-    fitted = np.einsum("kj,rkjd->rkd", weights, points[:, idx])
-    resid_mm = np.linalg.norm(fitted - targets, axis=2) * scale * 10.0
+    idx, weights, distance_px = _solve(points, targets, faces)
+    resid_mm = distance_px * scale * 10.0
     return {
         "about": "MediaPipe Face Landmarker's 478 points -> ICT-FaceKit's 68 Multi-PIE landmark vertices; each "
         "landmark = sum(weights[k][j] * point[mediapipe_indices[k][j]]) in the picture. Built by "
         "scripts/build_landmark_table.py from renders of ICT faces.",
-        "landmark_vertices": ids.tolist(),
-        "mediapipe_indices": idx.astype(int).tolist(),
-        "weights": np.round(weights, 6).tolist(),
-        "model_landmarks_cm": np.round(neutral_landmarks, 5).tolist(),
+        **_rows(ids, idx, weights, neutral_landmarks),
         "meta": {
             "face_model": model.name,
             "mediapipe_model_sha256": sha256_of(path),
@@ -198,20 +210,13 @@ def build_photo(ict_path=None, model_path=None, faces: int = PHOTO_FACES, progre
     scores = [s for _, _, s in found]
     widths = [float(np.ptp(t[:, 0])) for t in targets]
     path = locate_face_landmarker(model_path)
-    if len(points) < faces // 2:
-        raise SystemExit(f"MediaPipe found a face on only {len(points)} of {faces} renders: the renderer is broken")
-    points, targets = np.array(points), np.array(targets)
-    idx, weights = solve_weights(points, targets)
-    fitted = np.einsum("kj,rkjd->rkd", weights, points[:, idx])
-    resid = np.linalg.norm(fitted - targets, axis=2) / np.array(widths)[:, None]  # in face widths
+    idx, weights, distance_px = _solve(points, targets, faces)
+    resid = distance_px / np.array(widths)[:, None]  # in face widths
     return {
         "about": "MediaPipe Face Landmarker's 478 points -> ICT-FaceKit's 68 Multi-PIE landmark vertices, for "
         "photos; each landmark = sum(weights[k][j] * point[mediapipe_indices[k][j]]) in the picture. Built by "
         "scripts/build_landmark_table.py --photo from Cycles renders of ICT faces with eyes and eyebrows.",
-        "landmark_vertices": ids.tolist(),
-        "mediapipe_indices": idx.astype(int).tolist(),
-        "weights": np.round(weights, 6).tolist(),
-        "model_landmarks_cm": np.round(model.neutral_cm[ids].astype(np.float64), 5).tolist(),
+        **_rows(ids, idx, weights, model.neutral_cm[ids].astype(np.float64)),
         "meta": {
             "face_model": model.name,
             "mediapipe_model_sha256": sha256_of(path),
