@@ -1,12 +1,15 @@
-"""README picture: the LeePerrySmith scan fitted end to end (automatic landmarks), then edited.
+"""README pictures: the LeePerrySmith scan (or, with --photo, a photo) fitted end to end, then edited.
 
     python scripts/fit_scan_strip.py [--out docs/images/fit_scan_strip.png] [--px 256] [--samples 12]
                                      [--cache meshes.npz]
+    python scripts/fit_scan_strip.py --photo PHOTO [--out docs/images/fit_photo_strip.png]
 
 Columns: the scan | the large-scale fit (no details) | with the fitted SDVAE details | the same face 30 years
 older | smiling (large-scale smile and the detail model's smile), all in the fitted face's own frame, Cycles CPU.
 The older and smiling maps are residual edits of the fitted map (fitted + G(z, target) - G(z, fitted state)).
-`--cache` keeps the fitted meshes so a re-render skips the fit (about 1-3 min here).
+`--cache` keeps the fitted meshes so a re-render skips the fit (about 1-3 min here). With `--photo` the first column
+is the photo (cropped to the face) and the rest is `fit_photo`'s face with its shading-fitted map, edited the same
+way (the map moved by `DetailModel.edit` from the fit's expression and age).
 """
 
 from __future__ import annotations
@@ -39,11 +42,10 @@ def fit_meshes(levels: int) -> dict:
         os.environ["SDVAE_MEDIAPIPE_MODEL"] = str(MEDIAPIPE)
     from sdvae_addon.api import DetailModel
     from sdvae_addon.corpus.expressions import FACESCAPE_EXPRESSIONS, expression_code
-    from sdvae_addon.detail.compose import compose_detail
     from sdvae_addon.facemodel.ict import load_ict
     from sdvae_addon.fit.detail_fit import DetailConfig
     from sdvae_addon.fit.landmarks import detect_scan_landmarks
-    from sdvae_addon.fit.scan import FitConfig, _subdivision, fit_scan, load_scan
+    from sdvae_addon.fit.scan import FitConfig, fit_scan, load_scan
     from sdvae_addon.fit.shape import ShapeConfig
 
     model, detail = load_ict(), DetailModel.load("default")
@@ -73,13 +75,59 @@ def fit_meshes(levels: int) -> dict:
         log(f"map {name}: RMS {float(np.sqrt(np.mean(np.square(m)))):.4f} mm")
     log(f"older - fitted RMS {float(np.sqrt(np.mean(np.square(older - fit.fitted_map_mm)))):.4f} mm")
 
+    out = _composed(model, fit.identity.astype(np.float32), fit.expression, smile, fit.fitted_map_mm, older, smiling,
+                    levels)  # fmt: skip
+    out["scan_vertices"] = fit.similarity.inverse_apply(scan.vertices).astype(np.float32)
+    out["scan_faces"] = np.asarray(scan.faces, np.int32)
+    out["centre"] = np.nanmean(fit.similarity.inverse_apply(pts), axis=0).astype(np.float32)
+    out["age"] = np.float32(fit.age_years)
+    return out
+
+
+def fit_photo_meshes(photo: Path, levels: int) -> dict:
+    """Fit a photo (fit_photo, details included) and compose the meshes in the face model's frame (cm)."""
+    import os
+
+    if "SDVAE_MEDIAPIPE_MODEL" not in os.environ and MEDIAPIPE.exists():
+        os.environ["SDVAE_MEDIAPIPE_MODEL"] = str(MEDIAPIPE)
+    from sdvae_addon.api import DetailModel
+    from sdvae_addon.corpus.expressions import FACESCAPE_EXPRESSIONS, expression_code
+    from sdvae_addon.facemodel.ict import load_ict
+    from sdvae_addon.fit.photo import PhotoFitConfig, fit_photo
+
+    model, detail = load_ict(), DetailModel.load("default")
+    fit = fit_photo(photo, PhotoFitConfig(), model=model, detail_model=detail)
+    lf, sd = fit.landmark_fit, fit.detail
+    rms = fit.report["detail"]["map_rms_mm"]
+    log(f"{photo.name}: landmarks {lf.rmse_px:.2f} px, age {fit.age_years:.0f}, map {rms:.3f} mm")
+    smile_code = expression_code(dict(FACESCAPE_EXPRESSIONS)["smile"], model.expression_names)
+    smile = np.maximum(lf.expression, smile_code).astype(np.float32)
+    src_e, src_a = lf.expression[None].astype(np.float32), np.float32(fit.age_years)
+    older = detail.edit(sd.map_mm, sd.code, src_e, src_a, src_e, min(fit.age_years + OLDER_YEARS, 80.0))
+    smiling = detail.edit(sd.map_mm, sd.code, src_e, src_a, smile[None], src_a)
+    out = _composed(model, lf.identity.astype(np.float32), lf.expression, smile, sd.map_mm, older, smiling, levels)
+    lm = fit.face.landmarks_px
+    c = (lm.min(0) + lm.max(0)) / 2 - [0, 0.1 * np.ptp(lm[:, 1])]
+    half = 0.75 * max(np.ptp(lm[:, 0]), np.ptp(lm[:, 1]))
+    x0, y0 = np.clip(np.round(c - half).astype(int), 0, None)
+    out["photo_rgb"] = fit.rgb[y0 : int(c[1] + half), x0 : int(c[0] + half)]
+    out["centre"] = np.asarray(model.vertices(lf.identity.astype(np.float32), lf.expression.astype(np.float32)),
+                               np.float32)[model.landmark_vertices].mean(0)  # fmt: skip
+    out["age"] = np.float32(fit.age_years)
+    return out
+
+
+def _composed(model, ident, expression, smile, fitted_map, older, smiling, levels: int) -> dict:
+    """The four face meshes of the strip (cm): no details, the fitted map, older, smiling; and their polygons."""
+    from sdvae_addon.detail.compose import compose_detail
+    from sdvae_addon.fit.scan import _subdivision
+
     sub = _subdivision(model, levels)
-    ident = fit.identity.astype(np.float32)
     out = {}
     for key, expr, map_mm in (
-        ("base", fit.expression, np.zeros_like(fit.fitted_map_mm)),
-        ("fitted", fit.expression, fit.fitted_map_mm),
-        ("older", fit.expression, older),
+        ("base", expression, np.zeros_like(fitted_map)),
+        ("fitted", expression, fitted_map),
+        ("older", expression, older),
         ("smiling", smile, smiling),
     ):
         c = compose_detail(np.asarray(model.vertices(ident, expr.astype(np.float32))), model.topology, map_mm,
@@ -87,10 +135,6 @@ def fit_meshes(levels: int) -> dict:
         out[key] = np.asarray(c.vertices_cm, np.float32)
         topo = c.topology
     out["corner_verts"], out["poly_offsets"] = topo.corner_verts, topo.poly_offsets
-    out["scan_vertices"] = fit.similarity.inverse_apply(scan.vertices).astype(np.float32)
-    out["scan_faces"] = np.asarray(scan.faces, np.int32)
-    out["centre"] = np.nanmean(fit.similarity.inverse_apply(pts), axis=0).astype(np.float32)
-    out["age"] = np.float32(fit.age_years)
     return out
 
 
@@ -171,8 +215,12 @@ def render_strip(meshes: dict, out: Path, px: int, samples: int) -> None:
 
     tiles = []
     tmp = scratch_dir("sdvae-strip-")
-    sv, sf = meshes["scan_vertices"], meshes["scan_faces"]
-    objects = [add_mesh(bpy, "scan", sv, sf.ravel(), np.arange(0, sf.size + 1, 3))]
+    objects = []
+    if "scan_vertices" in meshes:
+        sv, sf = meshes["scan_vertices"], meshes["scan_faces"]
+        objects.append(add_mesh(bpy, "scan", sv, sf.ravel(), np.arange(0, sf.size + 1, 3)))
+    else:  # a photo: its crop is the first column
+        tiles.append(Image.fromarray(np.asarray(meshes["photo_rgb"], np.uint8)).resize((px, px), Image.LANCZOS))
     for key in ("base", "fitted", "older", "smiling"):
         objects.append(add_mesh(bpy, key, meshes[key], meshes["corner_verts"], meshes["poly_offsets"]))
     for ob in objects:
@@ -189,7 +237,7 @@ def render_strip(meshes: dict, out: Path, px: int, samples: int) -> None:
     strip = Image.new("RGB", (len(tiles) * (px + gap) - gap, px + top), (255, 255, 255))
     draw = ImageDraw.Draw(strip)
     age = float(meshes["age"])
-    labels = list(COLUMNS)
+    labels = list(COLUMNS) if "scan_vertices" in meshes else ["photo", *COLUMNS[1:]]
     labels[2] = f"fitted details ({age:.0f} y)"
     labels[3] = f"{min(age + OLDER_YEARS, 80):.0f} y"
     for k, (tile, label) in enumerate(zip(tiles, labels, strict=True)):
@@ -202,21 +250,23 @@ def render_strip(meshes: dict, out: Path, px: int, samples: int) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "images" / "fit_scan_strip.png")
+    ap.add_argument("--out", type=Path, help="default: docs/images/fit_scan_strip.png (--photo: fit_photo_strip.png)")
     ap.add_argument("--px", type=int, default=256)
     ap.add_argument("--samples", type=int, default=12)
     ap.add_argument("--levels", type=int, default=2, help="Subdivision of the fitted face")
     ap.add_argument("--cache", type=Path, help="an .npz of the fitted meshes: written if missing, else read")
+    ap.add_argument("--photo", type=Path, help="fit this photo instead of the scan")
     if argv is None and "--" in sys.argv:  # blender -b --python scripts/fit_scan_strip.py -- ARGS
         argv = sys.argv[sys.argv.index("--") + 1 :]
     args = ap.parse_args(argv)
     if args.cache and args.cache.exists():
         meshes = dict(np.load(args.cache))
     else:
-        meshes = fit_meshes(args.levels)
+        meshes = fit_photo_meshes(args.photo, args.levels) if args.photo else fit_meshes(args.levels)
         if args.cache:
             np.savez(args.cache, **meshes)
-    render_strip(meshes, args.out, args.px, args.samples)
+    out = args.out or ROOT / "docs" / "images" / ("fit_photo_strip.png" if args.photo else "fit_scan_strip.png")
+    render_strip(meshes, out, args.px, args.samples)
     return 0
 
 
