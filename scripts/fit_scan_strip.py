@@ -90,10 +90,12 @@ def fit_photo_meshes(photo: Path, levels: int) -> dict:
 
     if "SDVAE_MEDIAPIPE_MODEL" not in os.environ and MEDIAPIPE.exists():
         os.environ["SDVAE_MEDIAPIPE_MODEL"] = str(MEDIAPIPE)
+    from PIL import Image
+
     from sdvae_addon.api import DetailModel
     from sdvae_addon.corpus.expressions import FACESCAPE_EXPRESSIONS, expression_code
     from sdvae_addon.facemodel.ict import load_ict
-    from sdvae_addon.fit.photo import PhotoFitConfig, fit_photo
+    from sdvae_addon.fit.photo import PhotoFitConfig, face_square, fit_photo
 
     model, detail = load_ict(), DetailModel.load("default")
     fit = fit_photo(photo, PhotoFitConfig(), model=model, detail_model=detail)
@@ -106,11 +108,7 @@ def fit_photo_meshes(photo: Path, levels: int) -> dict:
     older = detail.edit(sd.map_mm, sd.code, src_e, src_a, src_e, min(fit.age_years + OLDER_YEARS, 80.0))
     smiling = detail.edit(sd.map_mm, sd.code, src_e, src_a, smile[None], src_a)
     out = _composed(model, lf.identity.astype(np.float32), lf.expression, smile, sd.map_mm, older, smiling, levels)
-    lm = fit.face.landmarks_px
-    c = (lm.min(0) + lm.max(0)) / 2 - [0, 0.1 * np.ptp(lm[:, 1])]
-    half = 0.75 * max(np.ptp(lm[:, 0]), np.ptp(lm[:, 1]))
-    x0, y0 = np.clip(np.round(c - half).astype(int), 0, None)
-    out["photo_rgb"] = fit.rgb[y0 : int(c[1] + half), x0 : int(c[0] + half)]
+    out["photo_rgb"] = np.asarray(Image.fromarray(fit.rgb).crop(face_square(fit.face.landmarks_px)))
     out["centre"] = np.asarray(model.vertices(lf.identity.astype(np.float32), lf.expression.astype(np.float32)),
                                np.float32)[model.landmark_vertices].mean(0)  # fmt: skip
     out["age"] = np.float32(fit.age_years)

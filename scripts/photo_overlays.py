@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     from PIL import Image
 
     from sdvae_addon.facemodel.ict import load_ict
-    from sdvae_addon.fit.photo import PhotoFitConfig, fit_photo, render_overlay, residual_picture
+    from sdvae_addon.fit.photo import PhotoFitConfig, face_square, fit_photo, render_overlay, residual_picture
     from sdvae_addon.paths import atomic_path
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -83,10 +83,7 @@ def main(argv=None) -> int:
     for name in PHOTOS:
         fit = fit_photo(Path(args.photos) / name, PhotoFitConfig(detail=False), model=model)
         picture = render_overlay(fit, model.topology.triangles())
-        lm = fit.face.landmarks_px
-        centre = (lm.min(0) + lm.max(0)) / 2 - [0, 0.1 * np.ptp(lm[:, 1])]
-        half = 0.75 * max(np.ptp(lm[:, 0]), np.ptp(lm[:, 1]))
-        box = [int(round(c)) for c in (centre[0] - half, centre[1] - half, centre[0] + half, centre[1] + half)]
+        box = face_square(fit.face.landmarks_px)
         panels.append(Image.fromarray(picture).crop(box).resize((PANEL_PX, PANEL_PX), Image.LANCZOS))
         print(f"{name}: landmark RMSE {fit.landmark_fit.rmse_px:.2f} px", file=sys.stderr)
     strip = Image.new("RGB", (PANEL_PX * len(panels), PANEL_PX))

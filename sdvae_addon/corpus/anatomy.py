@@ -45,6 +45,29 @@ class UVAnatomy:
         return pts if pts.ndim == 1 else pts.mean(0)
 
 
+def landmark_uvs(model: FaceModel) -> np.ndarray:
+    """(68, 2) float64 UV of the model's Multi-PIE landmark vertices."""
+    return model.topology.vertex_uvs(model.num_vertices)[model.landmark_vertices].astype(np.float64)
+
+
+def polyline_distance(points: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance of each point of xy (..., 2) to the polyline `points` (K, 2), and where along it the nearest point
+    lies (0 at the first vertex, 1 at the last, by length)."""
+    xy = np.asarray(xy, np.float64)
+    best = np.full(xy.shape[:-1], np.inf)
+    along = np.zeros(xy.shape[:-1])
+    seg_len = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    start = np.concatenate([[0.0], np.cumsum(seg_len)]) / seg_len.sum()
+    for k in range(len(points) - 1):
+        a, ab = points[k], points[k + 1] - points[k]
+        t = np.clip(((xy - a) @ ab) / (ab @ ab), 0, 1)
+        d = np.linalg.norm(xy - a - t[..., None] * ab, axis=-1)
+        closer = d < best
+        best[closer] = d[closer]
+        along[closer] = (start[k] + t * (start[k + 1] - start[k]))[closer]
+    return best, along
+
+
 def rasterize_polygons(uvs_per_poly: list[np.ndarray], size: int, supersample: int = 4) -> np.ndarray:
     """(H, W) coverage in [0, 1] of UV polygons (row 0 = v 0), by supersampled filling."""
     s = size * supersample

@@ -195,6 +195,15 @@ def params_dict(fit: PhotoFit, expression_names) -> dict:
     }
 
 
+def face_square(landmarks_px: np.ndarray) -> tuple[int, int, int, int]:
+    """A square (x0, y0, x1, y1) px around a face's landmarks with room for the forehead: pictures of a fit."""
+    lm = np.asarray(landmarks_px, np.float64)
+    centre = (lm.min(0) + lm.max(0)) / 2 - [0, 0.1 * np.ptp(lm[:, 1])]
+    half = 0.75 * max(np.ptp(lm[:, 0]), np.ptp(lm[:, 1]))
+    x0, y0, x1, y1 = (int(round(c)) for c in (*(centre - half), *(centre + half)))
+    return x0, y0, x1, y1
+
+
 def render_overlay(fit: PhotoFit, triangles: np.ndarray, alpha: float = 0.6) -> np.ndarray:
     """(H, W, 3) uint8: the fitted face shaded by its SH light (grey albedo), painted far to near over the photo,
     the detected landmarks in green and the fitted ones in red."""

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..corpus.anatomy import BROW_L, BROW_R, LIPS_OUTER, landmark_uvs, polyline_distance
+
 OVERLAY_PARTS = (
     "lacrimal_fluid_left", "lacrimal_fluid_right", "eye_blend_left", "eye_blend_right",
     "eye_occlusion_left", "eye_occlusion_right",
@@ -55,32 +57,19 @@ def eye_colours(model, rng) -> np.ndarray:
     return out
 
 
+def _polygons_on(model, parts, every: bool) -> np.ndarray:
+    """(P,) bool: the polygons with every corner (or, every=False, any corner) on one of `parts`."""
+    on = np.zeros(model.num_vertices, bool)
+    for name in parts:
+        on[_part_range(model, name)] = True
+    off = model.topology.poly_offsets
+    count = np.add.reduceat(on[model.topology.corner_verts].astype(np.int64), off[:-1])
+    return count == np.diff(off) if every else count > 0
+
+
 def hidden_polygons(model) -> np.ndarray:
     """(P,) bool: the polygons of the overlay shells (every corner on one of OVERLAY_PARTS)."""
-    topo = model.topology
-    hide = np.zeros(model.num_vertices, bool)
-    for name in OVERLAY_PARTS:
-        hide[_part_range(model, name)] = True
-    per_corner = hide[topo.corner_verts].astype(np.int64)
-    off = topo.poly_offsets
-    return np.add.reduceat(per_corner, off[:-1]) == np.diff(off)
-
-
-def _polyline_distance(points: np.ndarray, uu: np.ndarray, vv: np.ndarray):
-    """Distance of each (uu, vv) to a polyline and the position along it in [0, 1] (UV units)."""
-    best = np.full(uu.shape, np.inf)
-    along = np.zeros(uu.shape)
-    seg_len = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    start = np.concatenate([[0.0], np.cumsum(seg_len)]) / seg_len.sum()
-    for k in range(len(points) - 1):
-        a, b = points[k], points[k + 1]
-        ab = b - a
-        t = np.clip(((uu - a[0]) * ab[0] + (vv - a[1]) * ab[1]) / (ab @ ab), 0, 1)
-        d = np.hypot(uu - a[0] - t * ab[0], vv - a[1] - t * ab[1])
-        closer = d < best
-        best[closer] = d[closer]
-        along[closer] = (start[k] + t * (start[k + 1] - start[k]))[closer]
-    return best, along
+    return _polygons_on(model, OVERLAY_PARTS, every=True)
 
 
 def paint_face(albedo: np.ndarray, model, rng) -> np.ndarray:
@@ -88,18 +77,19 @@ def paint_face(albedo: np.ndarray, model, rng) -> np.ndarray:
     from scipy.ndimage import gaussian_filter
 
     h, w = albedo.shape[:2]
-    uv = model.topology.vertex_uvs(model.num_vertices)[model.landmark_vertices].astype(np.float64)
+    uv = landmark_uvs(model)
     vv, uu = np.meshgrid((np.arange(h) + 0.5) / h, (np.arange(w) + 0.5) / w, indexing="ij")
+    grid = np.stack([uu, vv], -1)
     out = albedo.astype(np.float64).copy()
     hair = gaussian_filter(rng.normal(size=(h, w)), (0.6, 2.5))  # streaks along u, the hair's direction
     hair = (hair - hair.mean()) / max(hair.std(), 1e-9)
     darkness = rng.uniform(0.85, 0.97)
     hair_rgb = BROW_RGB[rng.integers(len(BROW_RGB))]
     brow = np.zeros((h, w))
-    for inner_first, sl in ((False, slice(17, 22)), (True, slice(22, 27))):  # 17-21 run tail -> inner
+    for inner_first, sl in ((False, BROW_R), (True, BROW_L)):  # 17-21 run tail -> inner
         pts = uv[sl] if inner_first else uv[sl][::-1]
         # the landmarks trace the brow's upper edge: the band hangs below it
-        dist, along = _polyline_distance(pts, uu, vv)
+        dist, along = polyline_distance(pts, grid)
         thick = BROW_THICK_UV[0] + (BROW_THICK_UV[1] - BROW_THICK_UV[0]) * along
         below = np.interp(uu, np.sort(pts[:, 0]), pts[np.argsort(pts[:, 0]), 1]) - vv  # > 0 under the line
         inside = (below > -0.003) & (below < thick) & (dist < thick + 0.004)
@@ -111,7 +101,7 @@ def paint_face(albedo: np.ndarray, model, rng) -> np.ndarray:
     # lips: the outer mouth contour (landmarks 48-59) tinted towards red
     from matplotlib.path import Path as PolyPath
 
-    lips = PolyPath(uv[48:60]).contains_points(np.column_stack([uu.ravel(), vv.ravel()])).reshape(h, w)
+    lips = PolyPath(uv[LIPS_OUTER]).contains_points(grid.reshape(-1, 2)).reshape(h, w)
     lips = gaussian_filter(lips.astype(np.float64), 1.5)
     out *= 1 + lips[..., None] * (np.array([0.05, -0.25, -0.2]) * rng.uniform(0.7, 1.2))
     return np.clip(out, 0.01, 0.95).astype(np.float32)
@@ -119,11 +109,7 @@ def paint_face(albedo: np.ndarray, model, rng) -> np.ndarray:
 
 def appearance(model, albedo: np.ndarray, rng) -> dict:
     """The scene keys `scripts/render_photo.py` reads for eyes, lashes, brows and lips."""
-    topo = model.topology
-    eye = np.zeros(model.num_vertices, bool)
-    for side in ("left", "right"):
-        eye[_part_range(model, f"eyeball_{side}")] = True
-        eye[_part_range(model, f"eyelashes_{side}")] = True
-    eye_polys = np.add.reduceat(eye[topo.corner_verts].astype(np.int64), topo.poly_offsets[:-1]) > 0
+    eyes = [f"{part}_{side}" for part in ("eyeball", "eyelashes") for side in ("left", "right")]
+    eye_polys = _polygons_on(model, eyes, every=False)
     return {"albedo": paint_face(albedo, model, rng), "vertex_rgb": eye_colours(model, rng).astype(np.float32),
             "eye_polygons": eye_polys, "hidden_polygons": hidden_polygons(model)}  # fmt: skip

@@ -109,35 +109,25 @@ BROW_ABOVE_UV, BROW_BELOW_UV, BROW_BEYOND_UV = 0.012, 0.05, 0.02
 LIP_MARGIN_UV, LASH_MARGIN_UV = 0.012, 0.012
 
 
-def _segment_distance(points: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Distance of each uv (N, 2) to a polyline (K, 2)."""
-    best = np.full(len(uv), np.inf)
-    for a, b in zip(points[:-1], points[1:], strict=True):
-        ab = b - a
-        t = np.clip(((uv - a) @ ab) / (ab @ ab), 0, 1)
-        best = np.minimum(best, np.linalg.norm(uv - a - t[:, None] * ab, axis=1))
-    return best
-
-
 def hair_and_lips(model, uv: np.ndarray) -> np.ndarray:
     """(N,) bool: the UVs that show eyebrows, lips or the lash line in a photo, placed from the model's 68
     landmarks (their UVs): a band from just above each brow's landmark line (the brow's upper edge) to 0.05 below
     it, reaching 0.02 past its ends; the outer lip contour grown by 0.012; 0.012 around each eye's contour."""
     from matplotlib.path import Path as PolyPath
 
-    lm = model.topology.vertex_uvs(model.num_vertices)[model.landmark_vertices].astype(np.float64)
+    from ..corpus.anatomy import BROW_L, BROW_R, EYE_L, EYE_R, LIPS_OUTER, landmark_uvs, polyline_distance
+
+    lm = landmark_uvs(model)
     uv = np.nan_to_num(np.asarray(uv, np.float64), nan=-1.0)
     out = np.zeros(len(uv), bool)
-    for sl in (slice(17, 22), slice(22, 27)):
+    for sl in (BROW_R, BROW_L):
         brow = lm[sl][np.argsort(lm[sl][:, 0])]
         line_v = np.interp(uv[:, 0], brow[:, 0], brow[:, 1])
         along = (uv[:, 0] > brow[0, 0] - BROW_BEYOND_UV) & (uv[:, 0] < brow[-1, 0] + BROW_BEYOND_UV)
         out |= along & (uv[:, 1] < line_v + BROW_ABOVE_UV) & (uv[:, 1] > line_v - BROW_BELOW_UV)
-    lips = PolyPath(lm[48:60]).contains_points(uv)
-    out |= lips | (_segment_distance(np.vstack([lm[48:60], lm[48:49]]), uv) < LIP_MARGIN_UV)
-    for eye in (slice(36, 42), slice(42, 48)):
-        ring = np.vstack([lm[eye], lm[eye][:1]])
-        out |= PolyPath(ring).contains_points(uv) | (_segment_distance(ring, uv) < LASH_MARGIN_UV)
+    for contour, margin in ((LIPS_OUTER, LIP_MARGIN_UV), (EYE_R, LASH_MARGIN_UV), (EYE_L, LASH_MARGIN_UV)):
+        ring = np.vstack([lm[contour], lm[contour][:1]])
+        out |= PolyPath(ring).contains_points(uv) | (polyline_distance(ring, uv)[0] < margin)
     return out
 
 
