@@ -217,6 +217,30 @@ def test_extraction_recovers_the_map_and_masks_the_hole(ict_model, generator, sy
     assert ex.coverage > 0.7
 
 
+def test_synthetic_holes_cut_the_skin_and_a_half_scan_loses_its_eye(ict_model, generator):
+    """The eyeballs have UV layouts of their own: a hole is cut by the skin's UVs only, so a cheek hole leaves both
+    eyes whole, and a half scan has no eyeball on its hidden side (a floating eye without its lids pulled the
+    large-scale fit's eyelids onto it: eyeWide_L, eyeSquint_L and eyeLookDown_L at 1 for a true 0)."""
+    from scipy.spatial import cKDTree
+
+    from sdvae_addon.fit.synthetic import HALF_SCAN_EYE, make_synthetic_scan
+
+    def eye_cover(hole):
+        syn = make_synthetic_scan(ict_model, generator, seed=3, levels=1, hole=hole, units="cm", noise_mm=0.0)
+        tree = cKDTree(syn.similarity.inverse_apply(syn.scan.vertices))
+        out = {}
+        for part in ("eyeball_left", "eyeball_right"):
+            lo, hi = ict_model.parts[part]
+            d, _ = tree.query(syn.base_cm[lo : hi + 1])
+            out[part] = float(np.mean(d < 0.1))  # within 1 mm (measured: a scanned eye's farthest 0.7 mm)
+        return out
+
+    half, cheek = eye_cover("half"), eye_cover("cheek")
+    other = ({"eyeball_left", "eyeball_right"} - {HALF_SCAN_EYE}).pop()
+    assert half[HALF_SCAN_EYE] < 0.15 and half[other] == 1.0, half  # hidden: 8 % within 1 mm of the remaining skin
+    assert cheek == {"eyeball_left": 1.0, "eyeball_right": 1.0}, cheek
+
+
 def test_sub_texel_rays_average_the_scans_noise(ict_model, generator):
     """2 × 2 rays a texel on a dense noisy scan: closer to the true map than one ray, and the same map shape."""
     from sdvae_addon.fit.extract import ScanGeometry, extract_detail, texel_sampler

@@ -17,6 +17,7 @@ from .mesh import Scan, clean_scan, vertex_normals
 HELD_OUT_SEED = 9_001  # generator seed of the evaluation's identities (training corpora use seed 0)
 HOLES = ("cheek", "chin", "forehead", "half")
 SCAN_PARTS = ("face", "head_and_neck", "eyeball_left", "eyeball_right")
+HALF_SCAN_EYE = "eyeball_left"  # the subject's left: the side a "half" hole removes (+x in the model's frame)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -115,12 +116,22 @@ def make_synthetic_scan(
         keep_coarse |= (first >= lo) & (first <= hi)
     per = np.where(sizes == 4, 4**levels, sizes * 4 ** max(levels - 1, 0)) if levels else np.ones_like(sizes)
     keep = np.repeat(keep_coarse, per)
-    tris = _triangles(topo, np.flatnonzero(keep))
+    # The eyeballs have UV layouts of their own: a hole is cut by the skin's UVs, and a half scan loses the
+    # hidden side's eyeball whole (a scanner that does not see that half of the face does not see that eye).
+    eyes = np.zeros(len(sizes), bool)
+    for part in ("eyeball_left", "eyeball_right"):
+        lo, hi = model.parts[part]
+        eyes |= (first >= lo) & (first <= hi)
+    if hole == "half":
+        lo, hi = model.parts[HALF_SCAN_EYE]
+        keep &= ~np.repeat((first >= lo) & (first <= hi), per)
+    skin = _triangles(topo, np.flatnonzero(keep & ~np.repeat(eyes, per)))
+    eye_tris = _triangles(topo, np.flatnonzero(keep & np.repeat(eyes, per)))
     uv = topo.vertex_uvs(len(dv))
     lm_uv = uv[model.landmark_vertices]
     in_tile = np.isfinite(uv).all(1) & (uv >= 0).all(1) & (uv <= 1).all(1)
     gone = hole_mask_uv(np.nan_to_num(uv), hole, lm_uv) & in_tile
-    tris = tris[~gone[tris].all(axis=1)]
+    tris = np.concatenate([skin[~gone[skin].all(axis=1)], eye_tris])
     sigma = float(rng.uniform(0.02, 0.05)) if noise_mm is None else float(noise_mm)
     n = vertex_normals(dv, tris)
     dv = dv + n * rng.normal(0, sigma / 10.0, (len(dv), 1))  # cm
