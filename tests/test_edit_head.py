@@ -127,7 +127,21 @@ def test_files_round_trip_and_bad_files_say_so(tmp_path):
     head = eh.fit_edit_head(_toy_identities(5, gains), table, ["n", "a", "b", "c"], tuple("abcdef"), meta={"x": 1})
     path = head.save(tmp_path / "m.edit.safetensors")
     back = eh.EditHead.load(path)
-    np.testing.assert_allclose(back.weights, head.weights, atol=2e-3)  # stored as float16
+    # Stored as int8 rows (one per preset and block) with power-of-two scales: within 1/127 of each row's peak.
+    peak = np.abs(head.weights).max(-1, keepdims=True)
+    assert np.all(np.abs(back.weights - head.weights) <= peak / 127 + 1e-12)
+    from safetensors import safe_open
+
+    with safe_open(str(path), "numpy") as f:
+        assert (
+            f.get_tensor("weights").dtype == np.int8 and f.get_tensor(eh.SCALE_PREFIX + "weights").dtype == np.float16
+        )
+        metadata = f.metadata()
+    from safetensors.numpy import save_file  # a head written before int8 (format 1, float16 weights) still loads
+
+    v1 = {"weights": head.weights.astype(np.float16), "presets": head.presets.astype(np.float32)}
+    save_file(v1, str(tmp_path / "v1.edit.safetensors"), metadata={**metadata, "format_version": "1"})
+    np.testing.assert_array_equal(eh.EditHead.load(tmp_path / "v1.edit.safetensors").weights, v1["weights"])
     assert back.return_weights is None  # no clean sources with ages: a head without a return part, as before
     assert back.code_names == head.code_names and back.meta["x"] == 1 and back.meta["identities"] == 5
     (tmp_path / "bad.edit.safetensors").write_bytes(b"not a head")
@@ -156,7 +170,7 @@ def test_residual_edits_add_the_head_beside_a_checkpoint(tmp_path):
     maps = [rng.normal(0, 0.05, (3, info.size, info.size)).astype(np.float32) for _ in range(3)]
     ids = ((m[0], m, 40.0) for m in maps)
     head = eh.fit_edit_head(ids, table, ["neutral", "one", "two"], info.expression_names)
-    head = eh.EditHead.load(head.save(eh.head_path(ckpt)))  # as stored (float16 weights)
+    head = eh.EditHead.load(head.save(eh.head_path(ckpt)))  # as stored (int8 weights)
     rt = DetailRuntime(read_info(ckpt), backend="torch")
     assert rt.edit_head is not None
     x = rng.normal(0, 0.05, (info.size, info.size)).astype(np.float32)

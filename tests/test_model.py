@@ -351,6 +351,47 @@ def test_linear_path_starts_as_pca_and_survives_checkpoints(tmp_path):
         init_from_pca(SDVAE(ModelConfig(size=size, latent=k, basis=k + 1)), pca.mean_mm, pca.components, std, mask)
 
 
+def test_a_shipped_checkpoint_stores_its_basis_as_int8_rows(tmp_path, monkeypatch):
+    """`half` checkpoints store the basis as int8 rows with power-of-two scales: half the float16 bytes, values
+    within about 1 % and every one exactly a float16 (so the ONNX files' float16 basis equals torch's)."""
+    from safetensors import safe_open
+
+    cfg = ModelConfig(size=64, latent=16, basis=16)
+    torch.manual_seed(1)
+    net = SDVAE(cfg).eval()
+    with torch.no_grad():
+        rows = torch.randn(16, 64, 64) * torch.logspace(-4, -1, 64)[None, :, None]  # rows of very different scales
+        net.decoder.basis.copy_(rows)
+        net.decoder.basis_mean.normal_(0.0, 0.05)
+    half = checkpoint.save(tmp_path / "h.safetensors", net, half=True)
+    full = checkpoint.save(tmp_path / "f.safetensors", net)
+    with safe_open(str(half), "pt") as f:
+        assert f.get_tensor("model.decoder.basis").dtype == torch.int8
+        assert tuple(f.get_tensor("q8scale.model.decoder.basis").shape) == (16, 64, 1)
+    loaded = checkpoint.load(half).model
+    basis = loaded.decoder.basis
+    assert loaded.encoder.basis is basis and basis.dtype == torch.float32
+    assert torch.equal(basis.half().float(), basis)  # exactly float16 values
+    err = (basis - rows).square().mean((0, 2)).sqrt() / rows.square().mean((0, 2)).sqrt()
+    assert float(err.max()) < 0.02 and float(err.min()) > 1e-4  # every row scale keeps ~1 %, and it is not exact
+    assert torch.equal(checkpoint.load(full).model.decoder.basis, rows)  # training checkpoints stay exact
+    with safe_open(str(half), "pt") as f:
+        ints = f.get_tensor("model.decoder.basis")
+    assert int(ints.abs().amax(-1).min()) >= 64  # each row's power-of-two scale uses at least half the int8 range
+    z = torch.randn(2, cfg.latent)
+    e, a = torch.zeros(2, cfg.expressions), torch.zeros(2)
+    with torch.no_grad():
+        exact = checkpoint.load(full).model.decode(z, e, a)
+        gap = float((loaded.decode(z, e, a) - exact).abs().max())
+    assert 0 < gap < 0.02 * float(exact.abs().max())
+    # A file from a newer format version is refused with a message that says what to do.
+    monkeypatch.setattr(checkpoint, "FORMAT_VERSION", "9")
+    newer = checkpoint.save(tmp_path / "n.safetensors", net)
+    monkeypatch.undo()
+    with pytest.raises(CheckpointError, match="newer version"):
+        checkpoint.load(newer)
+
+
 def test_frozen_linear_path_stays_pca_while_the_rest_trains():
     """freeze_linear_path: Adam steps leave the encoder's projection and the decoder's z_id columns of the
     coefficients exactly as PCA set them, while the conditions' columns, the convolutions and the encoder's own

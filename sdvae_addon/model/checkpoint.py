@@ -17,12 +17,33 @@ from ..errors import CheckpointError, SdvaeError
 from ..paths import atomic_path
 
 FORMAT = "sdvae-checkpoint"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 2: `half` files store the QUANTIZED tensors as int8 rows
 CHECKPOINT_FILE = "checkpoint.safetensors"  # a run's latest state (resume from it)
 BEST_FILE = "best.safetensors"  # a run's best validation checkpoint (what a run folder means elsewhere)
 PACKAGE_CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 CONTENT_HASH = "content_sha256"  # metadata key: SHA-256 of the tensors and the other metadata, set on save
 _FLOAT_DTYPES = {"F16": "<f2", "F32": "<f4", "F64": "<f8", "BF16": None}  # safetensors dtype -> numpy (None: bf16)
+# Shipped (`half`) checkpoints store these tensors as int8 rows (`quantize_rows`): the linear path's basis is 68 % of
+# a float16 basis checkpoint's bytes. Their scales sit beside them under SCALE_PREFIX + name.
+QUANTIZED = ("decoder.basis",)
+SCALE_PREFIX = "q8scale."
+
+
+def quantize_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """int8 values and float16 power-of-two scales, one per row (last axis) of `a`: q · scale has at most 7
+    significant bits, so every dequantised value is exactly a float16 (the ONNX files' float16 basis equals the
+    torch model's). Relative RMS error about 1 % of a row's values."""
+    a = np.asarray(a, np.float32)
+    peak = np.abs(a).max(axis=-1, keepdims=True)
+    exponent = np.ceil(np.log2(np.maximum(peak, 2.0**-30) / 127.0))
+    scale = np.exp2(np.clip(exponent, -24, 15)).astype(np.float32)
+    q = np.clip(np.rint(a / scale), -127, 127).astype(np.int8)
+    return q, scale.astype(np.float16)
+
+
+def dequantize_rows(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """float32 values of `quantize_rows`' (int8, float16 scale) pair."""
+    return np.asarray(q, np.float32) * np.asarray(scale, np.float32)
 
 
 @dataclasses.dataclass
@@ -72,7 +93,8 @@ def save(
     meta: dict | None = None,
     half: bool = False,
 ) -> Path:
-    """Write a checkpoint atomically. `half` stores floating weights as float16 (shipping; not for resuming)."""
+    """Write a checkpoint atomically. `half` stores floating weights as float16 and the `QUANTIZED` tensors as int8
+    rows (shipping; not for resuming)."""
     import torch
     from safetensors.torch import save as serialize
     from safetensors.torch import save_file
@@ -80,6 +102,11 @@ def save(
     tensors: dict[str, torch.Tensor] = {}
     for k, v in model.state_dict().items():
         v = v.detach().cpu()
+        if half and k in QUANTIZED:
+            q, scale = quantize_rows(v.float().numpy())
+            tensors[f"model.{k}"] = torch.from_numpy(q)
+            tensors[f"{SCALE_PREFIX}model.{k}"] = torch.from_numpy(scale)
+            continue
         tensors[f"model.{k}"] = (v.half() if half and v.is_floating_point() else v).contiguous()
     opt_meta = None
     if optimizer is not None:
@@ -180,6 +207,7 @@ def _bits(entry: dict) -> int:
 
 def load(name_or_path: str | os.PathLike, device: str = "cpu", with_optimizer: bool = False) -> Loaded:
     """Rebuild the model (and optionally the optimizer state) from a checkpoint, with clear errors."""
+    import torch
     from safetensors import safe_open
 
     from .net import SDVAE, ModelConfig
@@ -199,12 +227,19 @@ def load(name_or_path: str | os.PathLike, device: str = "cpu", with_optimizer: b
     verify(path)
     if metadata.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a safetensors file but not an SDVAE checkpoint (no '{FORMAT}' metadata)")
+    if int(metadata.get("format_version", "1")) > int(FORMAT_VERSION):
+        raise CheckpointError(f"{path} is a checkpoint from a newer version of the add-on: update the add-on")
     try:
         config = ModelConfig.from_dict(json.loads(metadata["config"]))
         train_state = json.loads(metadata.get("train_state", "{}"))
         meta = json.loads(metadata.get("meta", "{}"))
     except (KeyError, json.JSONDecodeError, TypeError, SdvaeError) as e:
         raise CheckpointError(f"{path}: its configuration cannot be read ({e}); the file is damaged") from None
+    for name in [k for k in tensors if k.startswith(SCALE_PREFIX)]:  # int8 rows back to float32
+        scale, key = tensors.pop(name), name[len(SCALE_PREFIX) :]
+        if key not in tensors:
+            raise CheckpointError(f"{path}: the scales {name!r} have no tensor {key!r}; the file is damaged")
+        tensors[key] = torch.from_numpy(dequantize_rows(tensors[key].numpy(), scale.numpy()))
     model = SDVAE(config)
     want = model.state_dict()
     got = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}

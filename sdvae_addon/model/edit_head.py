@@ -46,11 +46,12 @@ import numpy as np
 
 from ..errors import CheckpointError, ShapeError
 from ..paths import atomic_path
+from .checkpoint import SCALE_PREFIX, dequantize_rows, quantize_rows
 
 log = logging.getLogger(__name__)
 
 FORMAT = "sdvae-edit-head"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: int8 rows with power-of-two scales (1: float16)
 RADIUS = 1  # the neighbourhood: (2R + 1)² texels
 BLOCK = 4  # texels per block side: 64 × 64 blocks on a 256² map
 RIDGE = 1e-3  # times the mean diagonal of a block's normal matrix
@@ -227,11 +228,13 @@ class EditHead:
             "code_names": json.dumps(list(self.code_names)),
             "meta": json.dumps(self.meta),
         }
-        tensors = {"weights": self.weights.astype(np.float16), "presets": self.presets.astype(np.float32)}
-        if self.age_weights is not None:
+        tensors = {"presets": self.presets.astype(np.float32)}
+        for name in ("weights", "return_weights"):  # int8 rows (one per preset and block): 95 % of the bytes, halved
+            w = getattr(self, name)
+            if w is not None:
+                tensors[name], tensors[SCALE_PREFIX + name] = quantize_rows(w)
+        if self.age_weights is not None:  # float16: its rows mix d and d² weights of very different sizes
             tensors["age_weights"] = self.age_weights.astype(np.float16)
-        if self.return_weights is not None:
-            tensors["return_weights"] = self.return_weights.astype(np.float16)
         with atomic_path(path) as tmp:
             save_file(tensors, str(tmp), metadata=metadata)
         return path
@@ -244,11 +247,19 @@ class EditHead:
         try:
             with safe_open(str(path), framework="numpy") as f:
                 md = f.metadata() or {}
-                weights = f.get_tensor("weights").astype(np.float32)
-                presets = f.get_tensor("presets").astype(np.float32)
                 keys = set(f.keys())
-                age_weights = f.get_tensor("age_weights").astype(np.float32) if "age_weights" in keys else None
-                back = f.get_tensor("return_weights").astype(np.float32) if "return_weights" in keys else None
+
+                def read(name):  # int8 rows with their scales, or float16 (heads written before them)
+                    if name not in keys:
+                        return None
+                    if SCALE_PREFIX + name in keys:
+                        return dequantize_rows(f.get_tensor(name), f.get_tensor(SCALE_PREFIX + name))
+                    return f.get_tensor(name).astype(np.float32)
+
+                weights, presets = read("weights"), read("presets")
+                age_weights, back = read("age_weights"), read("return_weights")
+                if weights is None or presets is None:
+                    raise KeyError("the file holds no 'weights' or 'presets'")
         except Exception as e:  # safetensors raises its own SafetensorError
             raise CheckpointError(f"{path} is not a readable edit head ({type(e).__name__}: {e})") from None
         if md.get("format") != FORMAT:
