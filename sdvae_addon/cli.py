@@ -177,6 +177,9 @@ def _age_estimator(args) -> int:
     guess = m["test_mae_mean_guess_years"]
     print(f"wrote {path}: test MAE {m['test_mae_years']:.1f} years on {m['test_maps']} TEST maps (always guessing "
           f"the training mean: {guess:.1f}), correlation {m['test_correlation']:.2f}")  # fmt: skip
+    if "test_expected_mae_years" in m:
+        print(f"  on their expected maps (no capture noise): MAE {m['test_expected_mae_years']:.1f} years, "
+              f"bias {m['test_expected_bias_years']:+.1f}")  # fmt: skip
     return 0
 
 

@@ -49,6 +49,10 @@ def test_shipped_estimator_tells_young_from_old_generator_faces(ict_model):
 
     est = ae.load_beside(resolve("default"))
     assert est is not None and est.meta["test_mae_years"] < 6.0
+    # Fitted on the expected maps too (a scan's skin has no capture's re-recorded texture): on the TEST identities'
+    # expected maps unbiased (measured -0.4 years; an estimator of captures alone read them 4.8 years younger).
+    assert est.meta["expected_maps"] and abs(est.meta["test_expected_bias_years"]) < 1.5
+    assert est.meta["test_expected_mae_years"] < 5.0
     gen = DetailGenerator(ict_model)
     mask = gen.anatomy.face_mask > 0.5
     table = expression_table(ict_model.expression_names)
@@ -59,6 +63,9 @@ def test_shipped_estimator_tells_young_from_old_generator_faces(ict_model):
         old.append(est(gen.render(person, table[i], age=62.0, capture=i), mask))
     print("young", np.round(young, 1), "old", np.round(old, 1))
     assert all(o > y for o, y in zip(old, young, strict=True)) and np.mean(old) - np.mean(young) > 25.0
+    clean = [est(gen.render(gen.identity(4242, i), table[i], age=a), mask) for i in range(4) for a in (22.0, 62.0)]
+    print("expected maps", np.round(clean, 1))
+    assert abs(np.mean(clean) - 42.0) < 5.0 and np.mean(clean[1::2]) - np.mean(clean[::2]) > 25.0
 
 
 def test_cli_without_a_corpus_says_how_to_make_one(tmp_path, capsys):

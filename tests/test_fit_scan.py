@@ -337,8 +337,8 @@ def test_fit_synthetic_scan_end_to_end(tmp_path, ict_model, detail_model, synthe
     assert d["after_details"]["median"] < 1.2 * d["before_details"]["median"]
     assert 0.7 < fit.report["coverage"] < 1.0
     # this scan is Subdivision 1 (coarser than the map's texels): its extracted detail is unlike the corpus' maps
-    # (measured: feature distance 4.7, trusted up to 3.5), so the estimate (38 years for 22) is not used
-    assert fit.report["age_source"] == "fitted" and fit.report["age_estimate"]["feature_distance"] > 3.5
+    # (measured: feature distance 2.7, trusted up to 2.4), so the estimate (40 years for 22) is not used
+    assert fit.report["age_source"] == "fitted" and fit.report["age_estimate"]["feature_distance"] > 2.4
     assert any("give the age" in w for w in fit.warnings)
     assert (fit.mask & ndimage.binary_erosion(syn.missing, iterations=4)).sum() < 0.01 * syn.missing.sum()
     assert stages[-1][1] == pytest.approx(1.0) and [f for _, f in stages] == sorted(f for _, f in stages)

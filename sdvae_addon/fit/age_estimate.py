@@ -29,10 +29,11 @@ BANDS = ((0.5, 1.0), (1.0, 2.0), (2.0, 4.0))  # (σ fine, σ coarse) texels of e
 MIN_COVERAGE = 0.2  # a region counts when this share of it was measured
 RIDGE = 1e-2
 # A map whose standardised features are this far from the corpus' (RMS over the features) is unlike anything the
-# estimator learnt from: measured, the corpus' TEST maps reach 2.2, the synthetic scans of `eval-fit scan` stay
-# inside, and the real LeePerrySmith scan (a coarse, noisy mesh: detail RMS 0.46 mm against the corpus' 0.05-0.09)
-# reads 6.4 and would be "80 years".
-UNLIKE_RMS_Z = 3.5
+# estimator learnt from: measured (the estimator fitted on captures and expected maps), the corpus' TEST captures
+# reach 2.03, the Subdivision-2 synthetic scans of `eval-fit scan` and of seeds 5 and 6 read 0.4-1.2, the tests'
+# coarse Subdivision-1 scan 2.7 (40 years for 22), and the real LeePerrySmith scan (a coarse, noisy mesh: detail RMS
+# 0.46 mm against the corpus' 0.05-0.09) 5.4 ("80 years"; 6.4 with the first estimator).
+UNLIKE_RMS_Z = 2.4
 
 
 def _blur(x: np.ndarray, w: np.ndarray, sigma: float) -> np.ndarray:
@@ -155,32 +156,54 @@ def load_beside(checkpoint_path) -> AgeEstimator | None:
     return AgeEstimator.load(p) if p.is_file() else None
 
 
-def fit_on_corpus(corpus, every: int = 3, progress=None) -> AgeEstimator:
+def fit_on_corpus(corpus, every: int = 3, progress=None, expected: bool = True) -> AgeEstimator:
     """Fitted on every `every`-th TRAIN map of a stored corpus (captures at every expression; the face mask as the
-    measured region); `meta` holds its mean absolute error on every `every`-th TEST map and the error of always
-    guessing the training mean."""
+    measured region) and, for a synthetic corpus with `expected`, the generator's expected map of each (no capture
+    noise: a scan's detail is the skin's without a capture's re-recorded texture, and read by an estimator of
+    captures alone it looked 4.8 years younger); `meta` holds its mean absolute error on every `every`-th TEST map
+    (and their expected maps), and the error of always guessing the training mean."""
+    meta = corpus.meta or {}
+    gen = None
+    if expected and "seed" in meta and str(meta.get("generator", "")).startswith("sdvae synthetic"):
+        from ..corpus.generator import DetailGenerator
+        from ..facemodel.ict import load_ict
+
+        gen, seed = DetailGenerator(load_ict(), corpus.size), int(meta["seed"])
 
     def rows_of(split):
         rows = corpus.indices(split)[::every]
-        f = []
+        f, fx, person = [], [], None
         for i, r in enumerate(rows):
-            m = corpus.map(int(r))
-            f.append(features(m, mask))
+            f.append(features(corpus.map(int(r)), mask))
+            if gen is not None:
+                ident = int(corpus.identity[r])
+                if person is None or person.index != ident:
+                    person = gen.identity(seed, ident)
+                fx.append(features(gen.render(person, corpus.code[r].astype(np.float32), float(corpus.age[r])), mask))
             if progress is not None:
                 progress(i + 1, len(rows))
-        return np.stack(f), corpus.age[rows].astype(np.float64)
+        return np.stack(f), (np.stack(fx) if fx else None), corpus.age[rows].astype(np.float64)
 
     mask = _face_mask(corpus)
-    f_train, y_train = rows_of("train")
-    f_test, y_test = rows_of("test")
-    est = AgeEstimator.fit(f_train, y_train)
+    f_train, fx_train, y_train = rows_of("train")
+    f_test, fx_test, y_test = rows_of("test")
+    if fx_train is None:
+        est = AgeEstimator.fit(f_train, y_train)
+    else:
+        est = AgeEstimator.fit(np.concatenate([f_train, fx_train]), np.concatenate([y_train, y_train]))
     pred = np.clip(est.predict_features(f_test), 16.0, 80.0)
     est.meta = {
-        "corpus": str(corpus.meta.get("generator", "")), "train_maps": len(y_train), "test_maps": len(y_test),
+        "corpus": str(meta.get("generator", "")), "train_maps": len(y_train), "test_maps": len(y_test),
+        "expected_maps": fx_train is not None,
         "test_mae_years": float(np.abs(pred - y_test).mean()),
+        "test_bias_years": float((pred - y_test).mean()),
         "test_mae_mean_guess_years": float(np.abs(y_train.mean() - y_test).mean()),
         "test_correlation": float(np.corrcoef(pred, y_test)[0, 1]),
     }  # fmt: skip
+    if fx_test is not None:
+        pred = np.clip(est.predict_features(fx_test), 16.0, 80.0)
+        est.meta["test_expected_mae_years"] = float(np.abs(pred - y_test).mean())
+        est.meta["test_expected_bias_years"] = float((pred - y_test).mean())
     return est
 
 
