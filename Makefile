@@ -79,7 +79,8 @@ edit-head: $(STAMP)
 	$(PY) -m sdvae_addon edit-head --data $(CORPUS) --identities 600 --workers 2 \
 		--out sdvae_addon/checkpoints/default.edit.safetensors
 
-# The age estimator fit-scan holds the detail fit's age at when no age is given (fit/age_estimate.py): a minute.
+# The age estimator fit-scan holds the detail fit's age at when no age is given (fit/age_estimate.py): fitted on the
+# corpus' captures and the generator's expected maps of them (rendered: about 8 minutes here).
 age-estimator: $(STAMP)
 	$(PY) -m sdvae_addon age-estimator --data $(CORPUS) --out sdvae_addon/checkpoints/default.age.json
 

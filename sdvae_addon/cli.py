@@ -566,10 +566,11 @@ def build_parser() -> argparse.ArgumentParser:
         "age-estimator",
         help="fit the age estimator fit-scan uses when no age is given",
         description="Fit the age-from-detail estimator (sdvae_addon/fit/age_estimate.py: per region and band, the "
-        "log energy of the measured detail; ridge regression) on a stored corpus' TRAIN maps and score it on its "
+        "log energy of the measured detail; ridge regression) on a stored corpus' TRAIN maps and, for a synthetic "
+        "corpus, the generator's expected map of each (a scan's skin has no capture noise), and score it on its "
         "TEST identities. Write it beside a checkpoint as NAME.age.json (e.g. "
         "sdvae_addon/checkpoints/default.age.json): fit-scan and Fit to Scan then hold the detail fit's age at the "
-        "estimate. About a minute.",
+        "estimate. About 8 minutes on 2 cores (the expected maps are rendered).",
     )
     p.add_argument("--data", required=True, help="the stored corpus (`make corpus`)")
     p.add_argument("--out", required=True, metavar="FILE", help="the estimator to write (.age.json)")
