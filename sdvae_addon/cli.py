@@ -470,9 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "export",
         help="export a trained run as a checkpoint (--run), or a .blend's frames for a render farm (--blend)",
-        description="Two exports, told apart by their input. --run RUN: write RUN's weights (float16 unless "
-        "--no-half), prior and configuration as NAME.safetensors, and its decoder as NAME.decoder.onnx (decoding "
-        "without torch), into the package's checkpoints folder (loadable by NAME) or --out; an existing "
+        description="Two exports, told apart by their input. --run RUN: write RUN's weights (float16, the basis int8, "
+        "unless --no-half), prior and configuration as NAME.safetensors, and its decoder as NAME.decoder.onnx "
+        "(decoding without torch), into the package's checkpoints folder (loadable by NAME) or --out; an existing "
         "NAME.safetensors is kept unless --force. --blend FILE: run the saved .blend through Blender (the bpy "
         "module, scripts/farm_export.py) and write, per frame, each SDVAE face's detail map (EXR, mm), normal map, "
         "detailed mesh and Cycles frame into --out; work whose outputs verify against OUT/manifest/ (SHA-256 and "
@@ -486,7 +486,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="checkpoint export: folder (default: the package's checkpoints folder); "
         "--blend: the output folder (required)",
     )
-    p.add_argument("--half", action=argparse.BooleanOptionalAction, default=True, help="store float16 weights")
+    p.add_argument(
+        "--half",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="store float16 weights, the linear path's basis as int8 rows with power-of-two scales (default: on)",
+    )
     p.add_argument(
         "--force",
         action="store_true",
