@@ -30,7 +30,7 @@ MIN_COVERAGE = 0.2  # a region counts when this share of it was measured
 RIDGE = 1e-2
 # A map whose standardised features are this far from the corpus' (RMS over the features) is unlike anything the
 # estimator learnt from: measured (the estimator fitted on captures and expected maps), the corpus' TEST captures
-# reach 2.03, the Subdivision-2 synthetic scans of `eval-fit scan` and of seeds 5 and 6 read 0.4-1.2, the tests'
+# reach 2.03, the Subdivision-2 synthetic scans of `eval-fit scan` and of seeds 5 and 6 read 0.4-1.3, the tests'
 # coarse Subdivision-1 scan 2.7 (40 years for 22), and the real LeePerrySmith scan (a coarse, noisy mesh: detail RMS
 # 0.46 mm against the corpus' 0.05-0.09) 5.4 ("80 years"; 6.4 with the first estimator).
 UNLIKE_RMS_Z = 2.4
