@@ -374,14 +374,15 @@ def test_a_shipped_checkpoint_stores_its_basis_as_int8_rows(tmp_path, monkeypatc
     assert torch.equal(basis.half().float(), basis)  # exactly float16 values
     err = (basis - rows).square().mean((0, 2)).sqrt() / rows.square().mean((0, 2)).sqrt()
     assert float(err.max()) < 0.02 and float(err.min()) > 1e-4  # every row scale keeps ~1 %, and it is not exact
-    assert torch.equal(checkpoint.load(full).model.decoder.basis, rows)  # training checkpoints stay exact
+    exact_model = checkpoint.load(full).model
+    assert torch.equal(exact_model.decoder.basis, rows)  # training checkpoints stay exact
     with safe_open(str(half), "pt") as f:
         ints = f.get_tensor("model.decoder.basis")
     assert int(ints.abs().amax(-1).min()) >= 64  # each row's power-of-two scale uses at least half the int8 range
     z = torch.randn(2, cfg.latent)
     e, a = torch.zeros(2, cfg.expressions), torch.zeros(2)
     with torch.no_grad():
-        exact = checkpoint.load(full).model.decode(z, e, a)
+        exact = exact_model.decode(z, e, a)
         gap = float((loaded.decode(z, e, a) - exact).abs().max())
     assert 0 < gap < 0.02 * float(exact.abs().max())
     # A file from a newer format version is refused with a message that says what to do.

@@ -110,23 +110,23 @@ def make_synthetic_scan(
     # Keep the polygons of the scanned parts (subdivided polygons are grouped by coarse polygon).
     sizes = model.topology.polygon_sizes.astype(np.int64)
     first = model.topology.corner_verts[model.topology.poly_offsets[:-1]]
-    keep_coarse = np.zeros(len(sizes), bool)
-    for part in SCAN_PARTS:
-        lo, hi = model.parts[part]
-        keep_coarse |= (first >= lo) & (first <= hi)
     per = np.where(sizes == 4, 4**levels, sizes * 4 ** max(levels - 1, 0)) if levels else np.ones_like(sizes)
-    keep = np.repeat(keep_coarse, per)
+
+    def of_parts(*parts) -> np.ndarray:  # (dense polygons,) bool: those of the named parts
+        coarse = np.zeros(len(sizes), bool)
+        for part in parts:
+            lo, hi = model.parts[part]
+            coarse |= (first >= lo) & (first <= hi)
+        return np.repeat(coarse, per)
+
+    keep = of_parts(*SCAN_PARTS)
     # The eyeballs have UV layouts of their own: a hole is cut by the skin's UVs, and a half scan loses the
     # hidden side's eyeball whole (a scanner that does not see that half of the face does not see that eye).
-    eyes = np.zeros(len(sizes), bool)
-    for part in ("eyeball_left", "eyeball_right"):
-        lo, hi = model.parts[part]
-        eyes |= (first >= lo) & (first <= hi)
+    eyes = of_parts("eyeball_left", "eyeball_right")
     if hole == "half":
-        lo, hi = model.parts[HALF_SCAN_EYE]
-        keep &= ~np.repeat((first >= lo) & (first <= hi), per)
-    skin = _triangles(topo, np.flatnonzero(keep & ~np.repeat(eyes, per)))
-    eye_tris = _triangles(topo, np.flatnonzero(keep & np.repeat(eyes, per)))
+        keep &= ~of_parts(HALF_SCAN_EYE)
+    skin = _triangles(topo, np.flatnonzero(keep & ~eyes))
+    eye_tris = _triangles(topo, np.flatnonzero(keep & eyes))
     uv = topo.vertex_uvs(len(dv))
     lm_uv = uv[model.landmark_vertices]
     in_tile = np.isfinite(uv).all(1) & (uv >= 0).all(1) & (uv <= 1).all(1)
