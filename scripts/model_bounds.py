@@ -5,6 +5,7 @@
     python scripts/model_bounds.py local-edit --stream /tmp/bounds/stream.npy --data data/corpus [--source capture]
     python scripts/model_bounds.py energy                          # ~1 min: what the corpus' maps are made of
     python scripts/model_bounds.py local-refine --data data/corpus  # ~2 min, 6 GB: a local stage after PCA
+    python scripts/model_bounds.py spectrum --data data/corpus      # ~3 min, 4 GB: PCA-K up to K = 1024
 
 `generate` draws fresh identities from the training stream (`train --stream`'s generator and seed, 1000 + the
 corpus seed: never a corpus identity), all 20 expressions each, as the corpus stores them (captured, misregistered,
@@ -23,7 +24,8 @@ RMS and share of the maps' energy: what a model can learn and what no model can 
 whether a local stage after PCA could carry a decoder past it: PCA-128 is fitted on half of the training
 identities, and on the other half the best function of its reconstruction's 5 × 5 neighbourhood (linear, plus the
 centre's signed square and magnitude; weights per 32 × 32-texel block) predicting the map; scored on the test
-maps. Prints JSON.
+maps. `spectrum` scores PCA-K on the test maps for K = 16 ... 1024 from one fit on the stored training maps: no
+decoder that writes into the top K components (a nonlinear one included) can beat PCA-K. Prints JSON.
 """
 
 from __future__ import annotations
@@ -270,6 +272,36 @@ def cmd_local_refine(args) -> dict:
     return out
 
 
+def cmd_spectrum(args) -> dict:
+    """Test RMSE of PCA-K for K up to `--max-latent`, all from one fit on the stored training maps (as `eval`'s
+    PCA): the best any decoder that writes into the top-K principal components can do, whatever its code."""
+    from sdvae_addon.model.baselines import PCABaseline
+
+    c, mask = _corpus(args.data)
+    t = time.perf_counter()
+    pca = PCABaseline.fit(c.maps(c.indices("train")), args.max_latent, mask)
+    fit_s = time.perf_counter() - t
+    te = c.indices("test")
+    energy = np.zeros(args.max_latent)
+    total, count = 0.0, 0
+    for s in range(0, len(te), 200):
+        x = c.maps(te[s : s + 200]).astype(np.float32)[:, mask] - pca.mean_mm
+        energy += ((x @ pca.components.T).astype(np.float64) ** 2).sum(0)
+        total += float((x.astype(np.float64) ** 2).sum())
+        count += x.size
+    cum = np.cumsum(energy)
+    ks = [k for k in (16, 64, 128, 256, 512, 768, 1024, 1536, 2048) if k <= args.max_latent]
+    rmse = {k: float(np.sqrt((total - cum[k - 1]) / count)) for k in ks}
+    return {
+        "test_rmse_mm": rmse,
+        "over_pca128": {k: v / rmse[128] for k, v in rmse.items()} if 128 in rmse else {},
+        "mean_map_rmse_mm": float(np.sqrt(total / count)),
+        "training_maps": int(len(c.indices("train"))),
+        "test_maps": int(len(te)),
+        "fit_seconds": round(fit_s, 1),
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -284,6 +316,10 @@ def main(argv=None) -> int:
     lr = sub.add_parser("local-refine", help="a local 5x5 stage after PCA-128: how far it gets")
     lr.add_argument("--data", default="data/corpus")
     lr.set_defaults(func=cmd_local_refine)
+    sp = sub.add_parser("spectrum", help="PCA-K test RMSE up to K = 1024: what a decoder into a linear span reaches")
+    sp.add_argument("--data", default="data/corpus")
+    sp.add_argument("--max-latent", type=int, default=1024)
+    sp.set_defaults(func=cmd_spectrum)
     for name, fn in (("generate", cmd_generate), ("pca", cmd_pca), ("local-edit", cmd_local_edit)):
         p = g if name == "generate" else sub.add_parser(name)
         p.add_argument("--data", default="data/corpus", help="the stored corpus (test identities, split, seed)")

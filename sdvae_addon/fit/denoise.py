@@ -39,6 +39,9 @@ class DenoiserConfig:
     channels: int = 32
     layers: int = 5  # 3 × 3 convolutions: a receptive field of 2 · layers + 1 texels
     scale_mm: float = 0.05  # input and output unit
+    # Average the network's correction of the map and of its mirror image (the UV layout is left-right symmetric:
+    # the face mask overlaps its mirror to 99.94 %). False in files from before it.
+    mirror: bool = False
 
 
 def _network(cfg: DenoiserConfig):
@@ -73,6 +76,11 @@ class ScanDenoiser:
         """Denoised map in scale units from `inputs` (a torch tensor, batched)."""
         return x[:, 0] + self.net(x)[:, 0]
 
+    def forward_mirrored(self, x):
+        """`forward`, averaged with the mirrored map's correction mirrored back (`DenoiserConfig.mirror`)."""
+        flipped = self.net(x.flip(-1)).flip(-1)
+        return x[:, 0] + 0.5 * (self.net(x) + flipped)[:, 0]
+
     def apply(self, map_mm: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """(H, W) float32 mm: the denoised map, 0 outside the mask."""
         import torch
@@ -80,7 +88,8 @@ class ScanDenoiser:
         if np.shape(map_mm) != np.shape(mask) or np.ndim(map_mm) != 2:
             raise ValueError(f"map {np.shape(map_mm)} and mask {np.shape(mask)} must be one (H, W) shape")
         with torch.no_grad():
-            y = self.forward(self.inputs(map_mm, mask)[None])[0].numpy() * self.cfg.scale_mm
+            run = self.forward_mirrored if self.cfg.mirror else self.forward
+            y = run(self.inputs(map_mm, mask)[None])[0].numpy() * self.cfg.scale_mm
         return np.where(np.asarray(mask, bool), y, 0.0).astype(np.float32)
 
     def suits(self, map_mm: np.ndarray, mask: np.ndarray) -> tuple[bool, float]:
@@ -148,6 +157,7 @@ class TrainConfig:
     patch: int = 64
     lr: float = 1e-3
     validation: int = 4  # the last scans: validation, not trained on
+    mirror: bool = False  # also train on mirrored patches (half the batches' patches, seeded)
 
 
 def simulate_pair(model, gen, index: int, seed: int, noise_range=(0.0, 0.06), sampler=None) -> dict:
@@ -232,6 +242,10 @@ def train_denoiser(pairs: list[dict], cfg: TrainConfig = TrainConfig(), net_cfg:
         xb = torch.stack([x[i, :, a : a + P, b : b + P] for i, a, b in zip(idx, r, c, strict=True)])
         yb = torch.stack([y[i, a : a + P, b : b + P] for i, a, b in zip(idx, r, c, strict=True)])
         wb = torch.stack([w[i, a : a + P, b : b + P] for i, a, b in zip(idx, r, c, strict=True)])
+        if cfg.mirror:  # the mirrored face is a face too (a left-right symmetric UV layout)
+            flip = torch.from_numpy(rng.random(cfg.batch) < 0.5)
+            xb = torch.where(flip[:, None, None, None], xb.flip(-1), xb)
+            yb, wb = (torch.where(flip[:, None, None], t.flip(-1), t) for t in (yb, wb))
         loss = ((den.forward(xb) - yb) ** 2 * wb).sum() / wb.sum().clamp(min=1.0)
         opt.zero_grad()
         loss.backward()
