@@ -37,6 +37,8 @@ def test_untrained_denoiser_is_the_identity():
 
 
 def test_training_learns_and_the_file_round_trips(tmp_path):
+    import dataclasses
+
     from sdvae_addon.fit.denoise import DenoiserConfig, ScanDenoiser, TrainConfig, rmse, train_denoiser
 
     pairs = _toy_pairs(10)
@@ -59,6 +61,42 @@ def test_training_learns_and_the_file_round_trips(tmp_path):
     assert not den.suits(4 * p["extracted"], p["mask"])[0]  # far deeper detail than it learnt: left alone
     with pytest.raises(ValueError, match="none to train on"):
         train_denoiser(pairs[:2], cfg)
+    mirrored = train_denoiser(pairs, dataclasses.replace(cfg, mirror=True), DenoiserConfig(channels=12, layers=4))
+    vm = mirrored.meta["validation_rmse_mm"]  # mirrored patches of horizontal lines are as learnable
+    assert vm["denoised"] < 0.8 * vm["extracted"] and vm["denoised"] != v["denoised"]
+    assert mirrored.meta["train"]["mirror"] is True
+
+
+def test_mirror_averaging_makes_the_denoiser_mirror_equivariant_and_positions_are_inputs(tmp_path):
+    """With `mirror`, denoising a mirrored map gives the mirrored result (a plain network does not); `positional`
+    adds the |u - 0.5| and v channels, and both settings survive the file."""
+    import dataclasses
+
+    import torch
+
+    from sdvae_addon.fit.denoise import DenoiserConfig, ScanDenoiser
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(3)
+    x = rng.normal(0, 0.05, (32, 32)).astype(np.float32)
+    mask = rng.random((32, 32)) > 0.2
+    for positional in (False, True):
+        den = ScanDenoiser(DenoiserConfig(channels=8, layers=3, positional=positional))
+        torch.nn.init.normal_(den.net[-1].weight, std=0.3)  # a random, non-identity network
+        plain = den.apply(x, mask)
+        assert np.abs(den.apply(x[:, ::-1], mask[:, ::-1])[:, ::-1] - plain).max() > 1e-3  # not equivariant
+        den.cfg = dataclasses.replace(den.cfg, mirror=True)
+        y = den.apply(x, mask)
+        np.testing.assert_allclose(den.apply(x[:, ::-1], mask[:, ::-1])[:, ::-1], y, atol=1e-6)
+        assert np.abs(y - plain).max() > 1e-3
+        chans = den.inputs(x, mask)
+        assert chans.shape == (4 if positional else 2, 32, 32)
+        if positional:  # |u - 0.5| * 2 across, v down; both the same in the mirror image
+            np.testing.assert_allclose(chans[2, 0].numpy(), np.abs((np.arange(32) + 0.5) / 32 - 0.5) * 2, atol=1e-6)
+            np.testing.assert_allclose(chans[3, :, 5].numpy(), (np.arange(32) + 0.5) / 32, atol=1e-6)
+        back = ScanDenoiser.load(den.save(tmp_path / f"m{int(positional)}.safetensors"))
+        assert back.cfg == den.cfg
+        np.testing.assert_array_equal(back.apply(x, mask), y)
 
 
 def test_a_file_that_is_not_a_denoiser_says_what_to_do(tmp_path):

@@ -42,12 +42,15 @@ class DenoiserConfig:
     # Average the network's correction of the map and of its mirror image (the UV layout is left-right symmetric:
     # the face mask overlaps its mirror to 99.94 %). False in files from before it.
     mirror: bool = False
+    # Two more input channels: the texel's distance from the UV layout's vertical centre line (|u - 0.5|, mirror-
+    # invariant) and its height v, so the network can learn where on the face lines and noise sit.
+    positional: bool = False
 
 
 def _network(cfg: DenoiserConfig):
     import torch
 
-    layers = [torch.nn.Conv2d(2, cfg.channels, 3, padding=1), torch.nn.ReLU()]
+    layers = [torch.nn.Conv2d(4 if cfg.positional else 2, cfg.channels, 3, padding=1), torch.nn.ReLU()]
     for _ in range(cfg.layers - 2):
         layers += [torch.nn.Conv2d(cfg.channels, cfg.channels, 3, padding=1), torch.nn.ReLU()]
     last = torch.nn.Conv2d(cfg.channels, 1, 3, padding=1)
@@ -70,7 +73,13 @@ class ScanDenoiser:
 
         m = np.asarray(mask, bool)
         x = np.where(m, np.asarray(map_mm, np.float32), 0.0) / self.cfg.scale_mm
-        return torch.from_numpy(np.stack([x, m.astype(np.float32)], axis=-3).astype(np.float32))
+        chans = [x, m.astype(np.float32)]
+        if self.cfg.positional:
+            h, w = m.shape[-2:]
+            u = np.broadcast_to(np.abs((np.arange(w) + 0.5) / w - 0.5) * 2, m.shape)
+            v = np.broadcast_to(((np.arange(h) + 0.5) / h)[:, None], m.shape)
+            chans += [u, v]
+        return torch.from_numpy(np.stack(chans, axis=-3).astype(np.float32))
 
     def forward(self, x):
         """Denoised map in scale units from `inputs` (a torch tensor, batched)."""
