@@ -590,11 +590,11 @@ def build_parser() -> argparse.ArgumentParser:
         "true surface with fit-scan's 2 x 2 rays a texel, and train the residual CNN of sdvae_addon/fit/denoise.py "
         "against the true maps; the last 4 scans score it. fit-scan and Fit to Scan use "
         "sdvae_addon/checkpoints/scan_denoiser.safetensors (`make scan-denoiser`: 48 scans of about 8 s each, then "
-        "about 5 minutes of training on 2 cores).",
+        "about 12 minutes of training on 2 cores).",
     )
     p.add_argument("--out", required=True, metavar="FILE", help="the denoiser to write (.safetensors)")
     p.add_argument("--scans", type=_whole(6), default=48, metavar="N", help="synthetic scans (default 48; 4 validate)")
-    p.add_argument("--steps", type=_whole(1), default=2000, metavar="N", help="Adam steps (default 2000)")
+    p.add_argument("--steps", type=_whole(1), default=4000, metavar="N", help="Adam steps (default 4000)")
     p.add_argument("--seed", type=_whole(0), default=1, help="seed of the scans and the training (default 1)")
     p.add_argument("--cache", metavar="DIR", help="keep the simulated scans' maps here (a rerun reuses them)")
     p.set_defaults(func=_scan_denoiser)

@@ -39,10 +39,10 @@ def test_untrained_denoiser_is_the_identity():
 def test_training_learns_and_the_file_round_trips(tmp_path):
     import dataclasses
 
-    from sdvae_addon.fit.denoise import DenoiserConfig, ScanDenoiser, TrainConfig, rmse, train_denoiser
+    from sdvae_addon.fit.denoise import TRAINED, DenoiserConfig, ScanDenoiser, TrainConfig, rmse, train_denoiser
 
     pairs = _toy_pairs(10)
-    cfg = TrainConfig(steps=150, batch=8, patch=24, lr=3e-3, validation=2)
+    cfg = TrainConfig(steps=150, batch=8, patch=24, lr=3e-3, validation=2, mirror=False)
     den = train_denoiser(pairs, cfg, DenoiserConfig(channels=12, layers=4))
     v = den.meta["validation_rmse_mm"]
     assert v["extracted"] == pytest.approx(0.03, rel=0.1)  # the noise it was given
@@ -61,10 +61,13 @@ def test_training_learns_and_the_file_round_trips(tmp_path):
     assert not den.suits(4 * p["extracted"], p["mask"])[0]  # far deeper detail than it learnt: left alone
     with pytest.raises(ValueError, match="none to train on"):
         train_denoiser(pairs[:2], cfg)
-    mirrored = train_denoiser(pairs, dataclasses.replace(cfg, mirror=True), DenoiserConfig(channels=12, layers=4))
+    # As `scan-denoiser` trains now: mirrored patches, the position channels and mirror averaging.
+    mirrored = train_denoiser(pairs, dataclasses.replace(cfg, mirror=True),
+                              dataclasses.replace(TRAINED, channels=12, layers=4))  # fmt: skip
     vm = mirrored.meta["validation_rmse_mm"]  # mirrored patches of horizontal lines are as learnable
     assert vm["denoised"] < 0.8 * vm["extracted"] and vm["denoised"] != v["denoised"]
-    assert mirrored.meta["train"]["mirror"] is True
+    assert mirrored.meta["train"]["mirror"] is True and mirrored.cfg.positional and mirrored.cfg.mirror
+    assert ScanDenoiser.load(mirrored.save(tmp_path / "m.safetensors")).cfg == mirrored.cfg
 
 
 def test_mirror_averaging_makes_the_denoiser_mirror_equivariant_and_positions_are_inputs(tmp_path):

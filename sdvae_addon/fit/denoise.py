@@ -36,6 +36,9 @@ SUITS_UP_TO = 1.5  # a map whose RMS exceeds this times the training maps' large
 
 @dataclasses.dataclass(frozen=True)
 class DenoiserConfig:
+    """The network's settings, stored in its file. The defaults are those of files from before `mirror` and
+    `positional` (they load unchanged); `TRAINED` is what training builds now."""
+
     channels: int = 32
     layers: int = 5  # 3 × 3 convolutions: a receptive field of 2 · layers + 1 texels
     scale_mm: float = 0.05  # input and output unit
@@ -45,6 +48,13 @@ class DenoiserConfig:
     # Two more input channels: the texel's distance from the UV layout's vertical centre line (|u - 0.5|, mirror-
     # invariant) and its height v, so the network can learn where on the face lines and noise sit.
     positional: bool = False
+
+
+# What `scan-denoiser` trains (`make scan-denoiser`): measured on 16 held-out simulated scans (seed 5, extracted on
+# their true surface; README), mirrored training patches and the position channels took the error from 0.0248 to
+# 0.0242 mm, mirror averaging to 0.0242 (4,000 steps: 0.0238); 48 channels and 7 layers instead did not help
+# (0.0249).
+TRAINED = DenoiserConfig(mirror=True, positional=True)
 
 
 def _network(cfg: DenoiserConfig):
@@ -161,12 +171,12 @@ class TrainConfig:
     scans: int = 48
     seed: int = 1  # the scans' seed (eval-fit scan's cases are seeds 0-3 of its own stream: another stream here)
     noise_mm: tuple[float, float] = (0.0, 0.06)
-    steps: int = 2000
+    steps: int = 4000  # 2,000 before the position channels: 0.0242 mm on the held-out scans, 4,000 0.0239
     batch: int = 16
     patch: int = 64
     lr: float = 1e-3
     validation: int = 4  # the last scans: validation, not trained on
-    mirror: bool = False  # also train on mirrored patches (half the batches' patches, seeded)
+    mirror: bool = True  # also train on mirrored patches (half the batches' patches, seeded)
 
 
 def simulate_pair(model, gen, index: int, seed: int, noise_range=(0.0, 0.06), sampler=None) -> dict:
@@ -225,7 +235,7 @@ def rmse(a, b, w) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b))[w] ** 2))) if w.any() else float("nan")
 
 
-def train_denoiser(pairs: list[dict], cfg: TrainConfig = TrainConfig(), net_cfg: DenoiserConfig = DenoiserConfig(),
+def train_denoiser(pairs: list[dict], cfg: TrainConfig = TrainConfig(), net_cfg: DenoiserConfig = TRAINED,
                    progress=None) -> ScanDenoiser:  # fmt: skip
     """Adam on random patches of the training pairs (all but the last cfg.validation), masked squared error
     against the true map over the measured face; `meta` holds the validation pairs' RMSE before and after."""
