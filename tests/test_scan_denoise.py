@@ -117,11 +117,12 @@ def test_the_shipped_denoiser_takes_noise_out_of_an_unseen_scan(ict_model):
     """A synthetic scan of another seed than the denoiser's training scans (a person no training scan had),
     extracted on its true surface as fit-scan's last round does."""
     from sdvae_addon.corpus.generator import DetailGenerator
-    from sdvae_addon.fit.denoise import SHIPPED, load_denoiser, rmse, simulate_pair
+    from sdvae_addon.fit.denoise import SHIPPED, TRAINED, load_denoiser, rmse, simulate_pair
 
     if not SHIPPED.is_file():
         pytest.fail(f"{SHIPPED} is missing: `make scan-denoiser` builds it")
     den = load_denoiser()
+    assert den.cfg == TRAINED, "the shipped denoiser is not what `make scan-denoiser` trains now: rerun it"
     gen = DetailGenerator(ict_model)
     pair = simulate_pair(ict_model, gen, index=0, seed=4242, noise_range=(0.035, 0.035))
     before = rmse(pair["extracted"], pair["truth"], pair["weight"])
