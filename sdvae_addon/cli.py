@@ -590,7 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
         "true surface with fit-scan's 2 x 2 rays a texel, and train the residual CNN of sdvae_addon/fit/denoise.py "
         "against the true maps; the last 4 scans score it. fit-scan and Fit to Scan use "
         "sdvae_addon/checkpoints/scan_denoiser.safetensors (`make scan-denoiser`: 48 scans of about 8 s each, then "
-        "about 12 minutes of training on 2 cores).",
+        "about 15 minutes of training on 2 cores).",
     )
     p.add_argument("--out", required=True, metavar="FILE", help="the denoiser to write (.safetensors)")
     p.add_argument("--scans", type=_whole(6), default=48, metavar="N", help="synthetic scans (default 48; 4 validate)")

@@ -52,7 +52,7 @@ class DenoiserConfig:
 
 # What `scan-denoiser` trains (`make scan-denoiser`): measured on 16 held-out simulated scans (seed 5, extracted on
 # their true surface; README), mirrored training patches and the position channels took the error from 0.0248 to
-# 0.0242 mm, mirror averaging to 0.0242 (4,000 steps: 0.0238); 48 channels and 7 layers instead did not help
+# 0.0242 mm, mirror averaging to 0.0242 (4,000 steps: 0.0239); 48 channels and 7 layers instead did not help
 # (0.0249).
 TRAINED = DenoiserConfig(mirror=True, positional=True)
 
@@ -171,7 +171,7 @@ class TrainConfig:
     scans: int = 48
     seed: int = 1  # the scans' seed (eval-fit scan's cases are seeds 0-3 of its own stream: another stream here)
     noise_mm: tuple[float, float] = (0.0, 0.06)
-    steps: int = 4000  # 2,000 before the position channels: 0.0242 mm on the held-out scans, 4,000 0.0239
+    steps: int = 4000  # 2,000: 0.0242 mm on the held-out scans, 4,000: 0.0239 (README)
     batch: int = 16
     patch: int = 64
     lr: float = 1e-3
