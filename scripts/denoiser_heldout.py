@@ -40,11 +40,10 @@ def main(argv=None) -> int:
     for path in args.denoisers:
         den = ScanDenoiser.load(path)
         row = {"config": dataclasses.asdict(den.cfg)}
-        for mirror in (False, True):
+        for key, mirror in (("denoised", False), ("mirror_averaged", True)):
             den.cfg = dataclasses.replace(den.cfg, mirror=mirror)
             err = float(np.mean([rmse(den.apply(p["extracted"], p["mask"]), p["truth"], p["weight"]) for p in pairs]))
-            row["mirror_averaged_mm" if mirror else "denoised_mm"] = err
-            row[("mirror_averaged" if mirror else "denoised") + "_over_extracted"] = err / out["extracted_mm"]
+            row[f"{key}_mm"], row[f"{key}_over_extracted"] = err, err / out["extracted_mm"]
         out[path] = row
     print(json.dumps(out, indent=1))
     return 0

@@ -256,7 +256,7 @@ def fit_scan(
             else:
                 warnings.append(
                     f"the scan's detail is unlike the training corpus' (feature distance {unlike:.1f}; the corpus' "
-                    f"own maps stay below 2.0, trusted up to {UNLIKE_RMS_Z:g}: a noisy or coarse scan), so its age "
+                    f"held-out maps reach 2.0, trusted up to {UNLIKE_RMS_Z:g}: a noisy or coarse scan), so its age "
                     "cannot be read from it; the detail fit's age is used, which is unreliable: give the age "
                     "(--age, Fit to Scan's Age)"
                 )
