@@ -12,8 +12,11 @@ def run(repeat: int = 5, identities: int = 60, workers: int = 2) -> dict:
     from ..corpus import synth
     from ..corpus.preprocess import align_to_reference
 
-    with tempfile.TemporaryDirectory() as tmp:
-        report = synth.synthesize(tmp, synth.SynthConfig(identities=identities, workers=workers))
+    rates = []  # the whole pipeline `repeat` times: this machine's timings vary run to run, the median less
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            report = synth.synthesize(tmp, synth.SynthConfig(identities=identities, workers=workers))
+        rates.append(report.maps_per_s)
     synth._init_worker(None, 256)
     gen, table = synth._WORKER["gen"], synth._WORKER["table"]
     t_ident, t_render, t_align = [], [], []
@@ -29,10 +32,11 @@ def run(repeat: int = 5, identities: int = 60, workers: int = 2) -> dict:
         align_to_reference([w[0] for w in warped], [w[1] for w in warped], ident.guide, gen.anatomy.face_mask)
         t_align.append((time.perf_counter() - t) / len(warped))
     return {
-        "maps_per_s": round(report.maps_per_s, 1),
+        "maps_per_s": round(statistics.median(rates), 1),
+        "maps_per_s_runs": [round(r, 1) for r in rates],
         "workers": workers,
         "identities": identities,
-        "seconds": round(report.seconds, 2),
+        "seconds_last_run": round(report.seconds, 2),
         "identity_ms_median": round(1000 * statistics.median(t_ident), 1),
         "render_ms_per_map_median": round(1000 * statistics.median(t_render), 2),
         "align_ms_per_map_median": round(1000 * statistics.median(t_align), 2),

@@ -75,7 +75,7 @@ def rasterize_polygons(uvs_per_poly: list[np.ndarray], size: int, supersample: i
     draw = ImageDraw.Draw(img)
     for poly in uvs_per_poly:
         # texel centres sit at integer coordinates in PIL's convention; PIL's row 0 is our row 0 (v = 0)
-        draw.polygon([(float(u * s - 0.5), float(v * s - 0.5)) for u, v in poly], fill=255)
+        draw.polygon((np.asarray(poly) * s - 0.5).ravel().tolist(), fill=255)
     a = np.asarray(img, dtype=np.float32) / 255.0
     return a.reshape(size, supersample, size, supersample).mean((1, 3))
 
@@ -88,10 +88,13 @@ def uv_anatomy(model: FaceModel, size: int = 256) -> UVAnatomy:
     polys = topo.polygons()
     corner_uv = topo.uvs[topo.corner_uvs]
     poly_uv = np.split(corner_uv, topo.poly_offsets[1:-1])
-    in_tile = [p for p in range(len(polys)) if ((poly_uv[p] >= 0) & (poly_uv[p] <= 1)).all()]
     skin_set = np.zeros(model.num_vertices, bool)
     skin_set[model.skin_vertices] = True
-    face_polys = [p for p in in_tile if skin_set[polys[p]].all()]
+    # polygons whose every corner lies in the unit tile and on a skin vertex (per corner, then per polygon)
+    corner_ok = ((corner_uv >= 0) & (corner_uv <= 1)).all(1)
+    in_tile = np.logical_and.reduceat(corner_ok, topo.poly_offsets[:-1])
+    on_skin = np.logical_and.reduceat(skin_set[topo.corner_verts], topo.poly_offsets[:-1])
+    face_polys = np.flatnonzero(in_tile & on_skin).tolist()
     coverage = rasterize_polygons([poly_uv[p] for p in face_polys], size)
     skin_mask = coverage > 0.5
     # A soft edge (about 3 texels) so generated detail fades out instead of stopping at a polygon border.
@@ -106,17 +109,24 @@ def uv_anatomy(model: FaceModel, size: int = 256) -> UVAnatomy:
     scale = np.zeros((size, size), np.float64)
     weight = np.zeros((size, size), np.float64)
     v_cm = model.neutral_cm
-    for p in face_polys:
-        idx = polys[p]
-        e3d = np.linalg.norm(v_cm[np.roll(idx, -1)] - v_cm[idx], axis=1).sum() * 10.0  # mm
-        puv = poly_uv[p]
-        e2d = np.linalg.norm(np.roll(puv, -1, axis=0) - puv, axis=1).sum() * size  # texels
-        if e2d <= 1e-9:
-            continue
-        cu, cv = puv.mean(0)
-        i, j = min(int(cu * size), size - 1), min(int(cv * size), size - 1)
-        scale[j, i] += e3d / e2d
-        weight[j, i] += 1
+    fp = np.asarray(face_polys, np.int64)
+    sizes = np.diff(topo.poly_offsets)[fp]
+    ratio = np.zeros(len(fp))  # per face polygon, in its order (float64, as the scalar arithmetic gave)
+    centre = np.zeros((len(fp), 2), corner_uv.dtype)
+    keep = np.zeros(len(fp), bool)
+    for n in np.unique(sizes):  # polygons of n corners at a time: (P, n) corners
+        rows = np.flatnonzero(sizes == n)
+        corners = topo.poly_offsets[fp[rows]][:, None] + np.arange(n)
+        v = v_cm[topo.corner_verts[corners]]
+        e3d = np.linalg.norm(np.roll(v, -1, axis=1) - v, axis=2).sum(1).astype(np.float64) * 10.0  # mm
+        puv = corner_uv[corners]
+        e2d = np.linalg.norm(np.roll(puv, -1, axis=1) - puv, axis=2).sum(1).astype(np.float64) * size  # texels
+        keep[rows] = e2d > 1e-9
+        ratio[rows] = e3d / np.where(keep[rows], e2d, 1.0)
+        centre[rows] = puv.mean(1)
+    ij = np.minimum((centre[keep].astype(np.float64) * size).astype(np.int64), size - 1)
+    np.add.at(scale, (ij[:, 1], ij[:, 0]), ratio[keep])  # in polygon order, as one at a time
+    np.add.at(weight, (ij[:, 1], ij[:, 0]), 1)
     num = ndimage.gaussian_filter(scale, 3)
     den = ndimage.gaussian_filter(weight, 3)
     mm_per_texel = np.where(den > 1e-6, num / np.maximum(den, 1e-12), np.nan)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .anatomy import UVAnatomy
+from .preprocess import flow_magnitude
 from .wrinkles import band_noise, smooth_warp
 
 CAPTURE_TAG = 0xCA97
@@ -66,5 +67,5 @@ def misregistration(rng: np.random.Generator, a: UVAnatomy, mean_px: float) -> n
         local = cv2.resize(local, (a.size, a.size), interpolation=cv2.INTER_LINEAR)
     flow = flow * 0.5 + local
     mask = a.core_mask > 0.5
-    scale = mean_px / max(float(np.linalg.norm(flow, axis=-1)[mask].mean()), 1e-6)
+    scale = mean_px / max(float(flow_magnitude(flow)[mask].mean()), 1e-6)
     return (flow * scale).astype(np.float32)

@@ -319,10 +319,10 @@ class DetailGenerator:
         `self.flow.flow(code)`) and deepened where the skin is compressed."""
         if not flow.any():
             return ident.anatomy
-        from .preprocess import warp
+        from .preprocess import flow_magnitude, warp
 
         flow = flow * ANATOMY_SHIFT
-        mag = np.linalg.norm(flow, axis=-1, keepdims=True)
+        mag = flow_magnitude(flow)[..., None]
         flow = flow * np.minimum(1.0, ANATOMY_SHIFT_MAX_PX / np.maximum(mag, 1e-6))
         compress = np.clip(-self.flow.strain(flow) * 4.0, -0.5, 1.5)
         return warp(ident.anatomy, -flow) * (1.0 + 0.6 * compress)
@@ -378,6 +378,10 @@ class DetailGenerator:
 
         rng = capture_rng(ident.seed, ident.index, key, MISALIGN_TAG)
         flow = misregistration(rng, self.anatomy, amplitude_px)
+        if len(images) > 1 and len({np.shape(im) for im in images}) == 1 and np.ndim(images[0]) == 2:
+            # one pass over the stacked images: the same values as one at a time
+            stacked = warp(np.ascontiguousarray(np.stack(images, -1), np.float32), flow)
+            return [stacked[..., k] for k in range(len(images))], flow
         return [warp(im, flow) for im in images], flow
 
     def region_masks(self) -> dict[str, np.ndarray]:

@@ -12,12 +12,18 @@ divergence is the skin's areal strain (negative = compressed).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import logging
+from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 from scipy.interpolate import LinearNDInterpolator
 
 from ..facemodel.base import FaceModel
+from ..paths import atomic_path, user_cache_dir
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -90,12 +96,50 @@ def expression_flow(model: FaceModel, size: int, mask: np.ndarray) -> Expression
 
 
 _CACHE: dict[tuple[int, int], ExpressionFlow] = {}
+FLOW_CACHE_VERSION = 1  # bump when `expression_flow` changes what it computes
+
+
+def flow_cache_path(model: FaceModel, size: int, mask: np.ndarray) -> Path:
+    """Where `cached_expression_flow` keeps the fields of this face model, map size and mask on disk: the user
+    cache, named by a hash of everything they are computed from (and numpy's and scipy's versions)."""
+    import scipy
+
+    topo = model.topology
+    h = hashlib.sha1(f"expression flow v{FLOW_CACHE_VERSION} {size} {np.__version__} {scipy.__version__}".encode())
+    arrays = (model.neutral_cm, model.expression_basis_cm, model.skin_vertices, topo.corner_verts,
+              topo.poly_offsets, topo.uvs, topo.corner_uvs, np.asarray(mask, np.float32))  # fmt: skip
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return user_cache_dir() / "expression-flow" / f"{h.hexdigest()[:24]}.npy"
 
 
 def cached_expression_flow(model: FaceModel, size: int, mask: np.ndarray) -> ExpressionFlow:
-    """`expression_flow` once per face model and map size in this process."""
+    """`expression_flow` once per face model and map size in this process, and once per machine: the fields are
+    kept in the user cache (`flow_cache_path`, 28 MB at 256²) and read back by every later process.
+
+    Why on disk: the fields take 0.5 s to compute alone, but the scattered-data interpolation inside slowed down
+    by up to 300x (2.5 minutes) when two processes computed it at once on a 2-core machine, as every corpus
+    worker used to. Reading the file costs milliseconds; an unwritable cache only means computing each time."""
     key = (id(model), size)
     if key not in _CACHE:
-        _CACHE.clear()  # one face model at a time: the fields are 28 MB at 256²
-        _CACHE[key] = expression_flow(model, size, mask)
+        _CACHE.clear()  # one face model at a time
+        path = flow_cache_path(model, size, mask)
+        expected = (model.num_expressions, size, size, 2)
+        flow = None
+        try:
+            stored = np.load(path, allow_pickle=False)
+            if stored.shape == expected and stored.dtype == np.float32:
+                flow = ExpressionFlow(stored, size)
+        except (OSError, ValueError):
+            pass  # absent, unreadable or truncated: computed below
+        if flow is None:
+            flow = expression_flow(model, size, mask)
+            try:
+                with atomic_path(path) as tmp:
+                    np.save(tmp, flow.flow_px)
+            except OSError as e:
+                log.debug("expression flow not cached at %s: %s", path, e)
+        _CACHE[key] = flow
     return _CACHE[key]

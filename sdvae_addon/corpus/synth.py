@@ -59,17 +59,36 @@ class SynthReport:
     epe_after_px: float | None  # mean flow error after alignment
 
 
-def _init_worker(face_model: str | None, size: int) -> None:
+def _build(face_model: str | None, size: int) -> None:
+    """The generator of this process (`_WORKER`), unless it is already there (as in a forked worker)."""
     from ..facemodel.ict import load_ict
     from .generator import DetailGenerator
 
+    if _WORKER.get("key") == (face_model, size):
+        return
+    model = load_ict(face_model)
+    _WORKER["gen"] = DetailGenerator(model, size)
+    _WORKER["table"] = expression_table(model.expression_names)
+    _WORKER["key"] = (face_model, size)
+
+
+def _init_worker(face_model: str | None, size: int) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
 
     cv2.setNumThreads(1)
+    _build(face_model, size)
+
+
+def warm(face_model: str | None, size: int) -> None:
+    """Compute what every worker would otherwise compute at start (the generator's expression flow fields, kept
+    in the user cache: `strain.cached_expression_flow`) here, once, before workers start."""
+    from ..facemodel.ict import load_ict
+    from .anatomy import uv_anatomy
+    from .strain import cached_expression_flow
+
     model = load_ict(face_model)
-    _WORKER["gen"] = DetailGenerator(model, size)
-    _WORKER["table"] = expression_table(model.expression_names)
+    cached_expression_flow(model, size, uv_anatomy(model, size).face_mask)
 
 
 def inverse_flow(flow: np.ndarray, iterations: int = 10) -> np.ndarray:
@@ -84,7 +103,7 @@ def inverse_flow(flow: np.ndarray, iterations: int = 10) -> np.ndarray:
 
 def make_identity(index: int, seed: int, misalign_px: float, align: bool, keep_captured: bool = False) -> dict:
     """One identity's 20 maps and metadata (runs in a worker; also usable directly after `_init_worker`)."""
-    from .preprocess import align_to_reference, warp, warp_flow
+    from .preprocess import alignment_flows, flow_magnitude, warp, warp_flow
 
     gen, table = _WORKER["gen"], _WORKER["table"]
     ident = gen.identity(seed, index)
@@ -93,30 +112,30 @@ def make_identity(index: int, seed: int, misalign_px: float, align: bool, keep_c
     captured = maps.copy() if keep_captured else None
     epe_before = epe_after = None
     if misalign_px > 0:
+        # The misregistered maps themselves are needed only as captured or when they stay unaligned: the aligned
+        # map is taken from the clean one (below), so otherwise only the guides are warped.
+        keep = captured is not None or not align
         warped, guides, flows = [], [], []
         for e in range(1, len(table)):
-            (m, gd), flow = gen.misalign(ident, e, misalign_px, maps[e], ident.guide)
-            warped.append(m)
-            guides.append(gen.capture_guide(ident, e, gd))
+            images, flow = gen.misalign(ident, e, misalign_px, *((maps[e], ident.guide) if keep else (ident.guide,)))
+            if keep:
+                warped.append(images[0])
+            guides.append(gen.capture_guide(ident, e, images[-1]))
             flows.append(flow)
         if captured is not None:  # as captured: misregistered, before alignment
             captured[1:] = np.stack(warped) * gen.anatomy.face_mask
         if align:
-            result = align_to_reference(warped, guides, ident.guide, gen.anatomy.face_mask)
-            # The remaining misregistration, measured on a few expressions (inverting a flow costs ~20 remaps).
+            found = alignment_flows(guides, ident.guide, gen.anatomy.face_mask)
+            # The remaining misregistration, measured on a few expressions (inverting a flow costs ~10 remaps).
             mask = gen.anatomy.core_mask > 0.5
             sample = range(0, len(flows), EPE_EVERY)
             truth = {k: inverse_flow(flows[k]) for k in sample}
-            epe_before = float(np.mean([np.linalg.norm(truth[k], axis=-1)[mask].mean() for k in sample]))
-            epe_after = float(
-                np.mean([np.linalg.norm(result.flows[k] - truth[k], axis=-1)[mask].mean() for k in sample])
-            )
+            epe_before = float(np.mean([flow_magnitude(truth[k])[mask].mean() for k in sample]))
+            epe_after = float(np.mean([flow_magnitude(found[k] - truth[k])[mask].mean() for k in sample]))
             # A real capture is sharp where it is misregistered, and alignment resamples it once. Our misregistered
             # map is itself a resampling, so take the aligned map from the clean one through the composite warp
             # (misregistration then alignment): one resampling, as in the real pipeline, with its residual error.
-            for k, (f, a) in enumerate(zip(flows, result.flows, strict=True)):
-                composite = a + warp_flow(f, a)
-                warped[k] = warp(maps[k + 1], composite)
+            warped = [warp(maps[k + 1], a + warp_flow(f, a)) for k, (f, a) in enumerate(zip(flows, found, strict=True))]
         maps[1:] = np.stack(warped) * gen.anatomy.face_mask
     n = len(table)
     return {
@@ -160,7 +179,10 @@ def synthesize(
         progress(done, config.identities)
     args = [(i, config.seed, config.misalign_px, config.align) for i in todo]
     if config.workers > 1 and len(todo) > 1:
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        fork = "fork" in mp.get_all_start_methods()
+        # The generator is built here first: forked workers inherit it, spawned ones read its cached flow fields.
+        _build(config.face_model, config.size)
+        ctx = mp.get_context("fork" if fork else "spawn")
         with ctx.Pool(config.workers, _init_worker, (config.face_model, config.size)) as pool:
             for item in pool.imap(_star_make_identity, args, chunksize=1):
                 _store(writer, item, epes)
@@ -192,7 +214,11 @@ def synthesize(
 
 
 def _star_make_identity(a):
-    return make_identity(*a)
+    item = make_identity(*a)
+    # The corpus stores float16: cast in the worker, so half the bytes travel back (the same values as the
+    # writer's own cast)
+    item["maps"] = item["maps"].astype(np.float16)
+    return item
 
 
 def _store(writer, item: dict, epes: list) -> None:

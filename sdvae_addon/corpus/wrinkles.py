@@ -46,22 +46,24 @@ def draw_furrows(size: int, furrows: list[Furrow], shoulder: float = 0.45) -> np
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, size - 1), min(y1, size - 1)
         if x1 < x0 or y1 < y0:
             continue
-        xs, ys = np.meshgrid(np.arange(x0, x1 + 1, dtype=np.float64), np.arange(y0, y1 + 1, dtype=np.float64))
-        p = np.stack([xs.ravel(), ys.ravel()], 1)  # (N, 2)
+        # (N, 1) pixels against (S,) segments, x and y apart: the same arithmetic as on (N, S, 2) stacks, in a third
+        # of the time
+        px = np.tile(np.arange(x0, x1 + 1, dtype=np.float64), y1 - y0 + 1)[:, None]
+        py = np.repeat(np.arange(y0, y1 + 1, dtype=np.float64), x1 - x0 + 1)[:, None]
         a, b = pts[:-1], pts[1:]  # (S, 2)
         ab = b - a
-        denom = np.maximum((ab**2).sum(1), 1e-12)
-        t = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(-1) / denom[None], 0.0, 1.0)  # (N, S)
-        closest = a[None] + t[..., None] * ab[None]
-        d2 = ((p[:, None, :] - closest) ** 2).sum(-1)
+        ax, ay, abx, aby = a[:, 0], a[:, 1], ab[:, 0], ab[:, 1]
+        denom = np.maximum(abx**2 + aby**2, 1e-12)
+        t = np.clip(((px - ax) * abx + (py - ay) * aby) / denom, 0.0, 1.0)  # (N, S)
+        d2 = (px - (ax + t * abx)) ** 2 + (py - (ay + t * aby)) ** 2
         seg = d2.argmin(1)
-        rows = np.arange(len(p))
+        rows = np.arange(len(px))
         dist2 = d2[rows, seg]
         tt = t[rows, seg]
         depth = f.depth_mm[seg] * (1 - tt) + f.depth_mm[seg + 1] * tt
         width = f.width_px[seg] * (1 - tt) + f.width_px[seg + 1] * tt
         profile = -np.exp(-0.5 * dist2 / width**2) + shoulder * np.exp(-0.5 * dist2 / (2.2 * width) ** 2)
-        out[y0 : y1 + 1, x0 : x1 + 1] += (depth * profile).reshape(ys.shape).astype(np.float32)
+        out[y0 : y1 + 1, x0 : x1 + 1] += (depth * profile).reshape(y1 - y0 + 1, x1 - x0 + 1).astype(np.float32)
     return out
 
 
@@ -109,7 +111,8 @@ def smooth_warp(rng: np.random.Generator, size: int, amplitude_px: float, waves:
         flow[..., k] += rng.uniform(-1, 1)  # and a global shift
     if n != size:
         flow = cv2.resize(flow, (size, size), interpolation=cv2.INTER_CUBIC)
-    return flow * (amplitude_px / max(float(np.sqrt((flow**2).sum(-1)).mean()), 1e-6))
+    length = np.sqrt(flow[..., 0] ** 2 + flow[..., 1] ** 2)  # = sqrt((flow**2).sum(-1)) to the bit, faster
+    return flow * (amplitude_px / max(float(length.mean()), 1e-6))
 
 
 def oriented_noise(
