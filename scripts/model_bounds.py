@@ -6,6 +6,7 @@
     python scripts/model_bounds.py energy                          # ~1 min: what the corpus' maps are made of
     python scripts/model_bounds.py local-refine --data data/corpus  # ~2 min, 6 GB: a local stage after PCA
     python scripts/model_bounds.py spectrum --data data/corpus      # ~3 min, 4 GB: PCA-K up to K = 1024
+    python scripts/model_bounds.py warp --data data/corpus          # ~8 min: PCA-K + a per-map smooth UV warp
 
 `generate` draws fresh identities from the training stream (`train --stream`'s generator and seed, 1000 + the
 corpus seed: never a corpus identity), all 20 expressions each, as the corpus stores them (captured, misregistered,
@@ -25,7 +26,9 @@ whether a local stage after PCA could carry a decoder past it: PCA-128 is fitted
 identities, and on the other half the best function of its reconstruction's 5 × 5 neighbourhood (linear, plus the
 centre's signed square and magnitude; weights per 32 × 32-texel block) predicting the map; scored on the test
 maps. `spectrum` scores PCA-K on the test maps for K = 16 ... 1024 from one fit on the stored training maps: no
-decoder that writes into the top K components (a nonlinear one included) can beat PCA-K. Prints JSON.
+decoder that writes into the top K components (a nonlinear one included) can beat PCA-K. `warp` is an oracle for a
+decoder that moves each person's anatomy into place: per test map, its PCA-K coordinates and a smooth warp of the
+reconstruction fitted to that very map, against PCA with as many numbers. Prints JSON.
 """
 
 from __future__ import annotations
@@ -302,6 +305,61 @@ def cmd_spectrum(args) -> dict:
     }
 
 
+def cmd_warp(args) -> dict:
+    """An oracle for a decoder that places each person's anatomy: per test map, its PCA-K coordinates and a smooth
+    UV warp (a g x g grid of offsets, bicubically upsampled) of the PCA reconstruction, fitted jointly to that map
+    (Adam, `--steps`). What K numbers plus 2 g² warp numbers reach, against PCA with as many numbers."""
+    import torch
+    import torch.nn.functional as F
+
+    from sdvae_addon.model.baselines import PCABaseline
+
+    torch.manual_seed(0)
+    c, mask = _corpus(args.data)
+    pca = PCABaseline.fit(c.maps(c.indices("train")), max(256, max(args.latents)), mask, solver="randomized")
+    rows = np.sort(np.random.default_rng(0).choice(c.indices("test"), args.maps, replace=False))
+    x = torch.from_numpy(c.maps(rows).astype(np.float32))[:, None]
+    m = torch.from_numpy(mask)[None, None].float()
+    pix = torch.from_numpy(np.flatnonzero(mask))
+    size = x.shape[-1]
+    mean, comps = torch.from_numpy(pca.mean_mm), torch.from_numpy(pca.components)
+    xv = x.flatten(1)[:, pix]
+    lin = torch.linspace(-1, 1, size)
+    gy, gx = torch.meshgrid(lin, lin, indexing="ij")
+    base = torch.stack([gx, gy], -1)[None]  # grid_sample's (x, y) in [-1, 1]
+
+    def image(vec):
+        out = torch.zeros(len(vec), size * size)
+        out[:, pix] = vec
+        return out.view(-1, 1, size, size)
+
+    def rmse(pred):
+        return float(torch.sqrt((((pred - x) * m) ** 2).sum() / (m.sum() * len(x))))
+
+    out: dict = {"pca": {}, "warped": {}, "maps": int(len(rows)), "steps": args.steps}
+    for k in sorted({*args.latents, *(k + 2 * g * g for k in args.latents for g in args.grids)}):
+        if k <= len(comps):
+            out["pca"][k] = rmse(image(mean + (xv - mean) @ comps[:k].T @ comps[:k]))
+    for k in args.latents:
+        ck = comps[:k]
+        for g in args.grids:
+            z = ((xv - mean) @ ck.T).clone().requires_grad_(True)
+            f = torch.zeros(len(x), 2, g, g, requires_grad=True)
+            opt = torch.optim.Adam([z, f], lr=0.01)
+            for _ in range(args.steps):
+                flow = F.interpolate(f, size=(size, size), mode="bicubic", align_corners=True)
+                warped = F.grid_sample(image(mean + z @ ck), base + flow.permute(0, 2, 3, 1) * (2.0 / size),
+                                       mode="bilinear", padding_mode="border", align_corners=True)  # fmt: skip
+                loss = (((warped - x) * m) ** 2).sum()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            out["warped"][f"{k}+{g}x{g}"] = {"numbers": k + 2 * g * g, "rmse_mm": rmse(warped.detach()),
+                                             "warp_rms_texels": float(f.detach().pow(2).mean().sqrt())}  # fmt: skip
+            print(f"PCA-{k} + {g}x{g} warp: {out['warped'][f'{k}+{g}x{g}']}", file=sys.stderr, flush=True)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -320,6 +378,13 @@ def main(argv=None) -> int:
     sp.add_argument("--data", default="data/corpus")
     sp.add_argument("--max-latent", type=int, default=1024)
     sp.set_defaults(func=cmd_spectrum)
+    w = sub.add_parser("warp", help="oracle: PCA-K plus a per-map smooth UV warp, against PCA")
+    w.add_argument("--data", default="data/corpus")
+    w.add_argument("--maps", type=int, default=80, help="test maps (each fitted on its own)")
+    w.add_argument("--latents", type=int, nargs="+", default=[64, 128])
+    w.add_argument("--grids", type=int, nargs="+", default=[4, 8])
+    w.add_argument("--steps", type=int, default=300)
+    w.set_defaults(func=cmd_warp)
     for name, fn in (("generate", cmd_generate), ("pca", cmd_pca), ("local-edit", cmd_local_edit)):
         p = g if name == "generate" else sub.add_parser(name)
         p.add_argument("--data", default="data/corpus", help="the stored corpus (test identities, split, seed)")
