@@ -498,6 +498,7 @@ def expected_identities(corpus, count: int, sources: str = "both", workers: int 
     seed = stream_seed(corpus, seed)
     jobs = [(seed, i) for i in range(count)]
     if workers > 0:
+        synth.warm(None, corpus.size)  # the workers read the flow fields computed here once
         pool = mp.get_context("spawn").Pool(workers, synth._init_worker, (None, corpus.size))
         results = pool.imap(_expected_identity, jobs)
     else:
