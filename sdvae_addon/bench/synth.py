@@ -11,6 +11,7 @@ import time
 def run(repeat: int = 5, identities: int = 60, workers: int = 2) -> dict:
     from ..corpus import synth
     from ..corpus.preprocess import align_to_reference
+    from ..model.precision import cpu_info
 
     rates = []  # the whole pipeline `repeat` times: this machine's timings vary run to run, the median less
     for _ in range(repeat):
@@ -44,4 +45,5 @@ def run(repeat: int = 5, identities: int = 60, workers: int = 2) -> dict:
         "after_alignment_px": round(report.epe_after_px, 3),
         "alignment_error_reduction": round(report.epe_before_px / report.epe_after_px, 1),
         "cores": os.cpu_count(),
+        "cpu": cpu_info().to_dict(),
     }
