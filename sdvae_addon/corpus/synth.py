@@ -91,6 +91,17 @@ def warm(face_model: str | None, size: int) -> None:
     cached_expression_flow(model, size, uv_anatomy(model, size).face_mask)
 
 
+def generator_pool(workers: int, face_model: str | None, size: int, method: str = "spawn"):
+    """A multiprocessing pool of `workers` generator processes (`_init_worker`). What each would compute at start
+    is computed here once first: forked workers inherit the generator (`_build`), spawned ones read the flow fields
+    `warm` left in the user cache (computing them in several processes at once stalled for minutes)."""
+    if method == "fork":
+        _build(face_model, size)
+    else:
+        warm(face_model, size)
+    return mp.get_context(method).Pool(workers, _init_worker, (face_model, size))
+
+
 def inverse_flow(flow: np.ndarray, iterations: int = 10) -> np.ndarray:
     """g with g(x) + flow(x + g(x)) = 0: undoes the warp x -> x + flow(x) (fixed-point iteration)."""
     from .preprocess import warp_flow
@@ -179,11 +190,8 @@ def synthesize(
         progress(done, config.identities)
     args = [(i, config.seed, config.misalign_px, config.align) for i in todo]
     if config.workers > 1 and len(todo) > 1:
-        fork = "fork" in mp.get_all_start_methods()
-        # The generator is built here first: forked workers inherit it, spawned ones read its cached flow fields.
-        _build(config.face_model, config.size)
-        ctx = mp.get_context("fork" if fork else "spawn")
-        with ctx.Pool(config.workers, _init_worker, (config.face_model, config.size)) as pool:
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        with generator_pool(config.workers, config.face_model, config.size, method) as pool:
             for item in pool.imap(_star_make_identity, args, chunksize=1):
                 _store(writer, item, epes)
                 done += 1

@@ -111,8 +111,9 @@ def smooth_warp(rng: np.random.Generator, size: int, amplitude_px: float, waves:
         flow[..., k] += rng.uniform(-1, 1)  # and a global shift
     if n != size:
         flow = cv2.resize(flow, (size, size), interpolation=cv2.INTER_CUBIC)
-    length = np.sqrt(flow[..., 0] ** 2 + flow[..., 1] ** 2)  # = sqrt((flow**2).sum(-1)) to the bit, faster
-    return flow * (amplitude_px / max(float(length.mean()), 1e-6))
+    from .preprocess import flow_magnitude
+
+    return flow * (amplitude_px / max(float(flow_magnitude(flow).mean()), 1e-6))
 
 
 def oriented_noise(

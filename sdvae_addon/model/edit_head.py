@@ -488,8 +488,6 @@ def expected_identities(corpus, count: int, sources: str = "both", workers: int 
     """(source, targets, age) of `count` fresh stream identities; the targets are the generator's EXPECTED maps at
     each preset, the source the expected neutral map ("expected"), the neutral capture ("capture"), or one item of
     each ("both": the head then learns to move clean maps and captured ones alike, and what a capture's noise is)."""
-    import multiprocessing as mp
-
     from ..corpus import synth
     from .stream import stream_seed
 
@@ -498,8 +496,7 @@ def expected_identities(corpus, count: int, sources: str = "both", workers: int 
     seed = stream_seed(corpus, seed)
     jobs = [(seed, i) for i in range(count)]
     if workers > 0:
-        synth.warm(None, corpus.size)  # the workers read the flow fields computed here once
-        pool = mp.get_context("spawn").Pool(workers, synth._init_worker, (None, corpus.size))
+        pool = synth.generator_pool(workers, None, corpus.size)
         results = pool.imap(_expected_identity, jobs)
     else:
         synth._init_worker(None, corpus.size)

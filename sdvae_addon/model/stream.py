@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-import multiprocessing as mp
 import time
 
 import numpy as np
@@ -159,10 +158,8 @@ class IdentityStream:
         self.generated = 0
         self.generate_s = 0.0  # worker time spent generating
         if workers > 0:
-            # spawn: the workers never inherit torch's thread pools (forking after torch has run is unsafe); they
-            # read the flow fields computed here once (`synth.warm`) instead of each computing them at start.
-            synth.warm(settings.face_model, settings.size)
-            self._pool = mp.get_context("spawn").Pool(workers, synth._init_worker, (settings.face_model, settings.size))
+            # spawn: the workers never inherit torch's thread pools (forking after torch has run is unsafe)
+            self._pool = synth.generator_pool(workers, settings.face_model, settings.size)
         elif _IN_PROCESS.get("init") != (settings.face_model, settings.size):
             synth._init_worker(settings.face_model, settings.size)  # loads the face model: once per process
             _IN_PROCESS["init"] = (settings.face_model, settings.size)
