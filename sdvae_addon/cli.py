@@ -568,6 +568,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_model("cmd_edit_head"))
 
     p = sub.add_parser(
+        "refine",
+        help="fit the decoder's local output stage on fresh identities (after training, before export)",
+        description="Add to a trained checkpoint the decoder's local output stage and fit it in closed form: each "
+        "decoded texel becomes a linear function of the decoded map's (2R+1)^2 neighbourhood, signed square and "
+        "magnitude, with weights per block of an LxL grid (bilinear between block centres), least squares over "
+        "identities drawn from the corpus' training stream (never a corpus identity). The linear path's blurred "
+        "reconstruction is what it sharpens. Prints the reconstruction error on further held-out stream "
+        "identities without and with it. About 1.5 s an identity here, generation included.",
+    )
+    p.add_argument("--run", required=True, help="the trained checkpoint (a run folder or .safetensors file)")
+    p.add_argument("--data", required=True, help="the corpus (its generator settings, seed and face mask)")
+    p.add_argument("--out", required=True, metavar="FILE", help="the refined checkpoint to write (.safetensors)")
+    p.add_argument("--identities", type=_whole(1), default=200, metavar="N", help="stream identities (default 200)")
+    p.add_argument("--heldout", type=_whole(1), default=20, metavar="N", help="identities scored after (default 20)")
+    p.add_argument("--radius", type=_whole(1), default=2, metavar="R", help="neighbourhood radius (default 2: 5x5)")
+    p.add_argument("--blocks", type=_whole(1), default=16, metavar="L", help="blocks per side (default 16)")
+    p.add_argument("--ridge", type=float, default=1e-3, help="pull of each block towards the pooled weights")
+    p.add_argument("--workers", type=_whole(0), default=1, metavar="N", help="generator processes (default 1)")
+    p.add_argument("--stream-seed", type=int, metavar="S", help="the stream's seed (default 1000 + the corpus seed)")
+    p.set_defaults(func=_model("cmd_refine"))
+
+    p = sub.add_parser(
         "age-estimator",
         help="fit the age estimator fit-scan uses when no age is given",
         description="Fit the age-from-detail estimator (sdvae_addon/fit/age_estimate.py: per region and band, the "

@@ -7,7 +7,11 @@ M is what the product shows of a code: G(z, c, a) plus, with an edit head beside
 of the reference decode G(z, neutral, 42) to c₀ and a (`runtime.DetailRuntime.generate`; `torch_generator`).
 
 divided by the number of valid texels, minimised by LBFGS from the encoder's code of the masked map and the best
-of a few starting ages; c₀ is the large-scale fit's expression. The same energy with a PCA basis and its Gaussian
+of a few starting ages; c₀ is the large-scale fit's expression. With a decoder that has a local output stage
+(`model.refine`), the code is fitted on the decoding without it, and the stage then sharpens what was measured, not
+what the fit guesses: the fitted map is the staged decoding where the map was measured and the unstaged one in the
+holes, blended over `FEATHER_TEXELS` (fitting through the stage, or sharpening the holes too, filled them worse:
+README, "The local output stage"). The same energy with a PCA basis and its Gaussian
 prior (`fit_pca`) has a closed form: the baseline the evaluation compares with.
 """
 
@@ -19,6 +23,8 @@ from collections.abc import Callable
 import numpy as np
 
 from ..model import AGE_MAX, AGE_MIN, check_age, normalise_age
+
+FEATHER_TEXELS = 2.0  # σ of the blend between the staged map (measured texels) and the unstaged one (holes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +68,11 @@ def fit_sdvae(
     net, prior = detail_model.net, detail_model.prior
     # what the product shows of a code (`DetailRuntime.generate`): with an edit head, the reference decode moved to
     # the state by the head (its expression part at the large-scale expression), so that is what is fitted
-    generate = torch_generator(net, getattr(detail_model, "edit_head", None), np.clip(expression0, 0, 1))
+    head = getattr(detail_model, "edit_head", None)
+    staged = bool(getattr(net.config, "refine_radius", 0))
+    # the code is fitted without the decoder's output stage (fitted through it, the code reads the measured
+    # texture and fills holes worse: README "The local output stage"); the stage then sharpens the measured part
+    generate = torch_generator(net, head, np.clip(expression0, 0, 1), refine=False)
     x = torch.as_tensor(np.where(mask, target_mm, 0.0), dtype=torch.float32)[None, None]
     m = torch.as_tensor(mask, dtype=torch.float32)[None, None]
     count = max(float(m.sum()), 1.0)
@@ -111,11 +121,23 @@ def fit_sdvae(
         c.clamp_(0.0, 1.0)
         a.clamp_(-1.0, 1.0)
         e, g = energy(z, c, a)
-    fitted = g[0, 0].numpy().astype(np.float32)
+        fitted = g[0, 0].numpy().astype(np.float32)
+        if staged:
+            sharp = torch_generator(net, head, c0[0].numpy())(z, c, a)[0, 0].numpy()
+            fitted = blend_measured(sharp, fitted, mask)
     rmse = float(np.sqrt(np.mean((fitted - target_mm)[mask] ** 2))) if mask.any() else float("nan")
     stats = {"energy": float(e), "rmse_valid_mm": rmse, "evaluations": calls[0]}
     age = _unnormalise(float(a.detach())) if fit_age else float(config.age_years)
     return DetailFit(z[0].detach().numpy().copy(), c[0].detach().numpy().copy(), age, fitted, stats)
+
+
+def blend_measured(staged: np.ndarray, raw: np.ndarray, mask: np.ndarray, sigma: float = FEATHER_TEXELS):
+    """The staged map where `mask` (measured) holds, the unstaged one elsewhere, feathered over σ texels."""
+    import cv2
+
+    w = cv2.GaussianBlur(np.asarray(mask, np.float32), (0, 0), sigma)
+    w = np.where(mask, np.maximum(w, 0.5), np.minimum(w, 0.5))  # at least half staged on every measured texel
+    return (raw + w * (staged - raw)).astype(np.float32)
 
 
 def fit_pca(

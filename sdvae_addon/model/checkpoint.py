@@ -26,6 +26,7 @@ _FLOAT_DTYPES = {"F16": "<f2", "F32": "<f4", "F64": "<f8", "BF16": None}  # safe
 # Shipped (`half`) checkpoints store these tensors as int8 rows (`quantize_rows`): the linear path's basis is 68 % of
 # a float16 basis checkpoint's bytes. Their scales sit beside them under SCALE_PREFIX + name.
 QUANTIZED = ("decoder.basis",)
+FULL_PRECISION = ("decoder.refine_weights",)  # kept float32 in `half` files: 7 k numbers a map's every texel reads
 SCALE_PREFIX = "q8scale."
 
 
@@ -93,8 +94,8 @@ def save(
     meta: dict | None = None,
     half: bool = False,
 ) -> Path:
-    """Write a checkpoint atomically. `half` stores floating weights as float16 and the `QUANTIZED` tensors as int8
-    rows (shipping; not for resuming)."""
+    """Write a checkpoint atomically. `half` stores floating weights as float16 (but `FULL_PRECISION`) and the
+    `QUANTIZED` tensors as int8 rows (shipping; not for resuming)."""
     import torch
     from safetensors.torch import save as serialize
     from safetensors.torch import save_file
@@ -107,7 +108,8 @@ def save(
             tensors[f"model.{k}"] = torch.from_numpy(q)
             tensors[f"{SCALE_PREFIX}model.{k}"] = torch.from_numpy(scale)
             continue
-        tensors[f"model.{k}"] = (v.half() if half and v.is_floating_point() else v).contiguous()
+        halve = half and v.is_floating_point() and k not in FULL_PRECISION
+        tensors[f"model.{k}"] = (v.half() if halve else v).contiguous()
     opt_meta = None
     if optimizer is not None:
         sd = optimizer.state_dict()

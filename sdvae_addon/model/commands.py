@@ -231,6 +231,41 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_refine(args) -> int:
+    import numpy as np
+
+    from ..cli_util import progress_bar
+    from ..corpus.store import Corpus
+    from ..errors import CheckpointError
+    from . import checkpoint
+    from . import refine as rf
+    from .stream import stream_seed
+
+    _check_corpus(args.data)
+    corpus = Corpus(args.data)
+    out = Path(args.out)
+    if out.resolve() == checkpoint.resolve(args.run).resolve():
+        raise CheckpointError(f"--out {out} is the checkpoint being refined: write another file (no optimizer in it)")
+    loaded = checkpoint.load(args.run)
+    net = rf.with_stage(loaded.model, args.radius, args.blocks)
+    mask = np.abs(corpus.maps(corpus.indices("train")[:64])).sum(0) > 0  # the face mask `eval` scores on
+    seed = stream_seed(corpus, args.stream_seed)
+    fit_bar = progress_bar("output stage", "identity")
+    batches = rf.stream_batches(corpus, 0, args.identities, args.workers, seed, fit_bar)
+    _, stats = rf.fit_refine(net, batches, mask, args.ridge)
+    held_bar = progress_bar("held out", "identity")
+    held = rf.score(net, rf.stream_batches(corpus, args.identities, args.heldout, args.workers, seed, held_bar), mask)
+    stats |= {"stream_seed": seed, "identities": args.identities, "heldout_identities": args.heldout, "heldout": held}
+    meta = dict(loaded.meta, refine=stats, refined_from=str(loaded.path))
+    path = checkpoint.save(out, net, prior=loaded.prior, train_state=loaded.train_state, meta=meta)
+    print(
+        f"held-out stream identities ({held['maps']} maps): reconstruction {held['rmse_without_mm']:.5f} mm without "
+        f"the output stage, {held['rmse_with_mm']:.5f} with it ({held['ratio']:.3f}x)"
+    )
+    print(f"wrote {path} (no optimizer state: export it, or evaluate it; train from the run itself)")
+    return 0
+
+
 def cmd_eval(args) -> int:
     from ..model.evaluate import evaluate
 

@@ -314,19 +314,19 @@ def load_beside(checkpoint_path, code_names=None, size=None) -> EditHead | None:
     return head
 
 
-def torch_generator(net, head: EditHead | None, target_code):
+def torch_generator(net, head: EditHead | None, target_code, refine: bool = True):
     """What `DetailRuntime.generate` shows, differentiable (torch) in the identity code and the age, for fits:
     fn(z (B, Z), c (B, E), age_norm (B,)) → (B, 1, H, W) mm = G(z, c, a) + H(G(z, ref); neutral → target_code,
     REFERENCE_AGE → a). The head's expression part is that of the fixed (E,) `target_code` (a fit's large-scale
     expression; its preset weights are a projection, not differentiated), its age part follows a. Both decodings
-    run as one batch. Without a head: `net.decode`."""
+    run as one batch. Without a head: `net.decode`. `refine=False`: the decoder without its output stage."""
     import torch
     import torch.nn.functional as F
 
     from . import REFERENCE_AGE
 
     if head is None:
-        return net.decode
+        return lambda z, c, a: net.decode(z, c, a, refine=refine)
     k, k1, k2 = (None if t is None else torch.as_tensor(t) for t in head.neutral_kernels(target_code))
     ref = float(_age_norm(REFERENCE_AGE))
     r = head.radius
@@ -334,7 +334,7 @@ def torch_generator(net, head: EditHead | None, target_code):
     def fn(z, c, a):
         b = z.shape[0]
         both = net.decode(torch.cat([z, z]), torch.cat([c, torch.zeros_like(c)]),
-                          torch.cat([a.expand(b), torch.full((b,), ref)]))  # fmt: skip
+                          torch.cat([a.expand(b), torch.full((b,), ref)]), refine=refine)  # fmt: skip
         g, base = both[:b], both[b:, 0]
         h, w = base.shape[-2:]
         nb = F.unfold(F.pad(base[:, None], (r, r, r, r)), 2 * r + 1).transpose(1, 2).reshape(b, h, w, -1)

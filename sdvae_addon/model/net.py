@@ -39,6 +39,12 @@ class ModelConfig:
     # expression, age). At initialisation the network is exactly PCA-K; training adds the conditional and
     # nonlinear part. 0: none (checkpoints from before it).
     basis: int = 0
+    # A local output stage (`model.refine`, fitted in closed form after training): each texel of the decoded map
+    # becomes a linear function of its (2R+1)² neighbourhood, its signed square, its magnitude and 1, with weights
+    # per block of a refine_blocks² grid (bilinear between block centres). The linear path cannot sharpen its own
+    # blurred reconstruction and the convolutions never see it; this stage does. 0: none (earlier checkpoints).
+    refine_radius: int = 0
+    refine_blocks: int = 16
 
     def __post_init__(self):
         if self.size < 16 or self.size & (self.size - 1):
@@ -59,6 +65,10 @@ class ModelConfig:
             )
         if not 0 <= self.basis <= 1024:
             raise ShapeError(f"basis must be in 0..1024, got {self.basis}")
+        if not 0 <= self.refine_radius <= 4:
+            raise ShapeError(f"refine radius must be in 0..4, got {self.refine_radius}")
+        if self.refine_radius and (self.refine_blocks < 1 or self.size % self.refine_blocks):
+            raise ShapeError(f"refine blocks must divide the map size {self.size}, got {self.refine_blocks}")
         if self.decoder_channels is not None:
             dec = tuple(int(c) for c in self.decoder_channels)
             if any(c < 1 for c in dec):
@@ -88,6 +98,8 @@ class ModelConfig:
             d["decoder_channels"] = list(self.decoder_channels)
         if not self.basis:
             del d["basis"]
+        if not self.refine_radius:  # earlier files' configurations stay byte for byte what they were
+            del d["refine_radius"], d["refine_blocks"]
         return d
 
     @classmethod
@@ -107,6 +119,33 @@ class ModelConfig:
 
 def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.InstanceNorm2d(cout, affine=True), nn.ELU())
+
+
+def refine_feature_count(radius: int) -> int:
+    return (2 * radius + 1) ** 2 + 3
+
+
+def refine_features(x: torch.Tensor, radius: int) -> torch.Tensor:
+    """(B, 1, H, W) mm -> (B, F, H, W): the (2R+1)² neighbourhood (zero outside the map; row-major offsets),
+    the signed square x·|x|, |x| and 1 (`ModelConfig.refine_radius`). Shifted slices, not a convolution: no FLOPs."""
+    h, w, r = x.shape[-2], x.shape[-1], int(radius)
+    p = nn.functional.pad(x, (r, r, r, r))
+    taps = [p[:, :, dy : dy + h, dx : dx + w] for dy in range(2 * r + 1) for dx in range(2 * r + 1)]
+    return torch.cat([*taps, x * x.abs(), x.abs(), torch.ones_like(x)], dim=1)
+
+
+def refine_identity(radius: int, blocks: int) -> torch.Tensor:
+    """(F, L, L) weights of a stage that leaves the map as it is (the centre tap 1)."""
+    w = torch.zeros(refine_feature_count(radius), blocks, blocks)
+    w[(2 * radius + 1) ** 2 // 2] = 1.0
+    return w
+
+
+def refine_apply(x: torch.Tensor, weights: torch.Tensor, radius: int) -> torch.Tensor:
+    """(B, 1, H, W) mm and (F, L, L) per-block weights -> (B, 1, H, W) mm: Σ_f feature_f · weight_f, the weights
+    bilinear between block centres (clamped at the edges; as `edit_head.upsample`)."""
+    wmap = nn.functional.interpolate(weights[None].to(x.dtype), size=x.shape[-2:], mode="bilinear", align_corners=False)
+    return (refine_features(x, radius) * wmap).sum(1, keepdim=True)
 
 
 class Encoder(nn.Module):
@@ -179,8 +218,13 @@ class Decoder(nn.Module):
             self.coef = nn.Linear(cond, cfg.basis)
         else:
             self.coef = None
+        self.refine_radius = cfg.refine_radius
+        if cfg.refine_radius:  # the identity until `refine.fit_refine` sets it
+            self.register_buffer("refine_weights", refine_identity(cfg.refine_radius, cfg.refine_blocks))
 
-    def forward(self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor, refine: bool = True
+    ) -> torch.Tensor:
         cond = torch.cat([expression, age_norm[:, None]], dim=1)  # (B, E + 1)
         h = self.fc(torch.cat([z_id, cond], dim=1)).view(-1, self.c0, self.bottleneck, self.bottleneck)
         for i, (up, film) in enumerate(zip(self.ups, self.films, strict=True)):
@@ -193,7 +237,10 @@ class Decoder(nn.Module):
         if self.coef is not None:
             coef = self.coef(torch.cat([z_id, cond], dim=1))  # (B, K)
             out = out + (coef @ self.basis.flatten(1).to(coef.dtype)).view_as(out)  # fp16 in ONNX files
-        return out * self.scale  # (B, 1, H, W) mm
+        out = out * self.scale  # (B, 1, H, W) mm
+        if self.refine_radius and refine:  # `refine=False`: the map the stage reads (what `fit_refine` fits on)
+            out = refine_apply(out, self.refine_weights, self.refine_radius)
+        return out
 
 
 class GradReverse(torch.autograd.Function):
@@ -261,15 +308,17 @@ class SDVAE(nn.Module):
             raise ShapeError(f"maps must be {self.config.size}x{self.config.size}, got {tuple(map_mm.shape[-2:])}")
         return self.encoder(map_mm)
 
-    def decode(self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor) -> torch.Tensor:
-        """-> (B, 1, H, W) mm."""
+    def decode(
+        self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor, refine: bool = True
+    ) -> torch.Tensor:
+        """-> (B, 1, H, W) mm. `refine=False`: without the decoder's output stage (where it has one)."""
         if expression.shape[-1] != self.config.expressions:
             raise ShapeError(
                 f"expression codes must have {self.config.expressions} entries, got {expression.shape[-1]}"
             )
         if z_id.shape[-1] != self.config.latent:
             raise ShapeError(f"identity codes must have {self.config.latent} entries, got {z_id.shape[-1]}")
-        return self.decoder(z_id, expression, age_norm)
+        return self.decoder(z_id, expression, age_norm, refine=refine)
 
     def parameter_count(self, part: str | None = None) -> int:
         mods = {
