@@ -61,13 +61,13 @@ demo: $(ZIP) facemodel
 corpus: $(STAMP) facemodel
 	$(PY) -m sdvae_addon synth --out $(CORPUS) --identities 400 --seed 0
 
-# The default checkpoint's recipe (corpus v3; about 10 minutes on a quiet 2-core AMD EPYC, fp32 where bf16 is
-# emulated; the training reproduced the shipped file's tensors bit for bit there):
+# The default checkpoint's recipe (corpus v3; about 11 minutes on a quiet 2-core AMD EPYC, fp32 where bf16 is emulated;
+# its training reproduced the shipped file's tensors bit for bit there):
 # a PCA-initialised linear path (--basis latent) beside the convolutions, 250 steps with everything trained
 # (--train-basis), the last step's weights (best.safetensors would be step 0, PCA itself, by 0.00005 mm of
 # validation RMSE; the last step fills scan holes and edits better: README), its prior, the decoder's local output
-# stage fitted in closed form on 200 fresh stream identities (model/refine.py), the shipped export (--force: this
-# target replaces the tracked sdvae_addon/checkpoints/default.safetensors on purpose).
+# stage fitted in closed form on 200 fresh stream identities (model/refine.py; 6 minutes here), the shipped export
+# (--force: this target replaces the tracked sdvae_addon/checkpoints/default.safetensors on purpose).
 default-checkpoint: $(STAMP)
 	$(PY) -m sdvae_addon train --data $(CORPUS) --out $(RUN) --basis latent --channels 8 16 32 64 128 128 \
 		--lr 1e-4 --train-basis --steps 250

@@ -573,9 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Add to a trained checkpoint the decoder's local output stage and fit it in closed form: each "
         "decoded texel becomes a linear function of the decoded map's (2R+1)^2 neighbourhood, signed square and "
         "magnitude, with weights per block of an LxL grid (bilinear between block centres), least squares over "
-        "identities drawn from the corpus' training stream (never a corpus identity). The linear path's blurred "
-        "reconstruction is what it sharpens. Prints the reconstruction error on further held-out stream "
-        "identities without and with it. About 1.5 s an identity here, generation included.",
+        "identities drawn from the corpus' training stream (never a corpus identity): what corrects the linear "
+        "path's reconstruction (blurred, with grain that is not the person's). Prints the reconstruction error "
+        "on further held-out stream identities without and with it. About 1.5 s an identity here, generation included.",
     )
     p.add_argument("--run", required=True, help="the trained checkpoint (a run folder or .safetensors file)")
     p.add_argument("--data", required=True, help="the corpus (its generator settings, seed and face mask)")

@@ -20,6 +20,7 @@ from sdvae_addon.model.net import (  # noqa: E402
     refine_apply,
     refine_feature_count,
     refine_features,
+    refine_weight_map,
 )
 
 TINY = ModelConfig(size=32, latent=8)
@@ -78,6 +79,8 @@ def test_features_and_weight_interpolation():
     want = np.einsum("bfhw,hwf->bhw", f.numpy(), upsample(w.transpose(1, 2, 0), 4))
     got = refine_apply(x, torch.from_numpy(w), 1)[:, 0].numpy()
     np.testing.assert_allclose(got, want, atol=1e-5)
+    stacked = (f * refine_weight_map(torch.from_numpy(w), 16)).sum(1)  # the accumulation = the stacked sum
+    np.testing.assert_allclose(got, stacked.numpy(), atol=1e-5)
 
 
 def test_block_least_squares_recovers_a_known_stage():

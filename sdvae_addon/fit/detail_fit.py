@@ -8,9 +8,9 @@ of the reference decode G(z, neutral, 42) to c₀ and a (`runtime.DetailRuntime.
 
 divided by the number of valid texels, minimised by LBFGS from the encoder's code of the masked map and the best
 of a few starting ages; c₀ is the large-scale fit's expression. With a decoder that has a local output stage
-(`model.refine`), the code is fitted on the decoding without it, and the stage then sharpens what was measured, not
-what the fit guesses: the fitted map is the staged decoding where the map was measured and the unstaged one in the
-holes, blended over `FEATHER_TEXELS` (fitting through the stage, or sharpening the holes too, filled them worse:
+(`model.refine`), the code is fitted on the decoding without it, and the stage then corrects what was measured,
+not what the fit guesses: the fitted map is the staged decoding where the map was measured and the unstaged one in the
+holes, blended over `FEATHER_TEXELS` (fitting through the stage, or staging the holes too, filled them worse:
 README, "The local output stage"). The same energy with a PCA basis and its Gaussian
 prior (`fit_pca`) has a closed form: the baseline the evaluation compares with.
 """
@@ -71,7 +71,7 @@ def fit_sdvae(
     head = getattr(detail_model, "edit_head", None)
     staged = bool(getattr(net.config, "refine_radius", 0))
     # the code is fitted without the decoder's output stage (fitted through it, the code reads the measured
-    # texture and fills holes worse: README "The local output stage"); the stage then sharpens the measured part
+    # texture and fills holes worse: README "The local output stage"); the stage then corrects the measured part
     generate = torch_generator(net, head, np.clip(expression0, 0, 1), refine=False)
     x = torch.as_tensor(np.where(mask, target_mm, 0.0), dtype=torch.float32)[None, None]
     m = torch.as_tensor(mask, dtype=torch.float32)[None, None]

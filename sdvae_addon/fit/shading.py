@@ -291,9 +291,7 @@ def fit_shading_sdvae_frames(problems, detail_model, expressions, age_years: flo
     from ..model.edit_head import torch_generator
 
     head = getattr(detail_model, "edit_head", None)  # what the product shows of a code: `DetailRuntime.generate`
-    # without the decoder's output stage (`model.refine`): it sharpens 1-2-texel detail a measured map holds, and a
-    # photo's shading resolves the face at its vertices, not that
-    gens = [torch_generator(net, head, c[0].numpy(), refine=False) for c in cs]
+    gens = [torch_generator(net, head, c[0].numpy()) for c in cs]
     terms = [(p, lambda z, a, c=c, g=g: g(z, c, a)) for p, c, g in zip(problems, cs, gens, strict=True)]
     return _fit(terms, z0, log_p, age_years, config)
 

@@ -326,7 +326,7 @@ def torch_generator(net, head: EditHead | None, target_code, refine: bool = True
     from . import REFERENCE_AGE
 
     if head is None:
-        return lambda z, c, a: net.decode(z, c, a, refine=refine)
+        return net.decode if refine else (lambda z, c, a: net.decode(z, c, a, refine=False))
     k, k1, k2 = (None if t is None else torch.as_tensor(t) for t in head.neutral_kernels(target_code))
     ref = float(_age_norm(REFERENCE_AGE))
     r = head.radius

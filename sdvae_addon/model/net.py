@@ -41,8 +41,8 @@ class ModelConfig:
     basis: int = 0
     # A local output stage (`model.refine`, fitted in closed form after training): each texel of the decoded map
     # becomes a linear function of its (2R+1)² neighbourhood, its signed square, its magnitude and 1, with weights
-    # per block of a refine_blocks² grid (bilinear between block centres). The linear path cannot sharpen its own
-    # blurred reconstruction and the convolutions never see it; this stage does. 0: none (earlier checkpoints).
+    # per block of a refine_blocks² grid (bilinear between block centres). Nothing else in the decoder sees the
+    # linear path's reconstruction to correct it (the convolutions run beside it); this stage does. 0: none.
     refine_radius: int = 0
     refine_blocks: int = 16
 
@@ -141,11 +141,25 @@ def refine_identity(radius: int, blocks: int) -> torch.Tensor:
     return w
 
 
-def refine_apply(x: torch.Tensor, weights: torch.Tensor, radius: int) -> torch.Tensor:
+def refine_weight_map(weights: torch.Tensor, size: int) -> torch.Tensor:
+    """(F, L, L) per-block weights -> (F, size, size): bilinear between block centres (clamped at the edges; as
+    `edit_head.upsample`)."""
+    return nn.functional.interpolate(weights[None], size=(size, size), mode="bilinear", align_corners=False)[0]
+
+
+def refine_apply(x: torch.Tensor, weights: torch.Tensor, radius: int, weight_map: torch.Tensor | None = None):
     """(B, 1, H, W) mm and (F, L, L) per-block weights -> (B, 1, H, W) mm: Σ_f feature_f · weight_f, the weights
-    bilinear between block centres (clamped at the edges; as `edit_head.upsample`)."""
-    wmap = nn.functional.interpolate(weights[None].to(x.dtype), size=x.shape[-2:], mode="bilinear", align_corners=False)
-    return (refine_features(x, radius) * wmap).sum(1, keepdim=True)
+    bilinear between block centres (`refine_weight_map`; or `weight_map`, (F, H, W), already so). Accumulated one
+    feature at a time: no (B, F, H, W) stack (in ONNX a chain of multiply-adds on the map)."""
+    h, w, r = x.shape[-2], x.shape[-1], int(radius)
+    wmap = refine_weight_map(weights.to(x.dtype), h) if weight_map is None else weight_map.to(x.dtype)
+    p = nn.functional.pad(x, (r, r, r, r))
+    k = 2 * r + 1
+    out = x * x.abs() * wmap[k * k] + x.abs() * wmap[k * k + 1] + wmap[k * k + 2]
+    for i in range(k * k):
+        dy, dx = divmod(i, k)
+        out = out + p[:, :, dy : dy + h, dx : dx + w] * wmap[i]
+    return out
 
 
 class Encoder(nn.Module):
@@ -218,9 +232,16 @@ class Decoder(nn.Module):
             self.coef = nn.Linear(cond, cfg.basis)
         else:
             self.coef = None
-        self.refine_radius = cfg.refine_radius
+        self.refine_radius, self.size = cfg.refine_radius, res
         if cfg.refine_radius:  # the identity until `refine.fit_refine` sets it
             self.register_buffer("refine_weights", refine_identity(cfg.refine_radius, cfg.refine_blocks))
+            # the weights per texel, for ONNX export (`freeze_refine`): a constant of the graph, not a resize per call
+            self.register_buffer("refine_map", torch.zeros(0), persistent=False)
+
+    def freeze_refine(self) -> None:
+        """Bake the output stage's per-texel weights into `refine_map` (export_onnx does, before tracing)."""
+        if self.refine_radius:
+            self.refine_map = refine_weight_map(self.refine_weights.float(), self.size).detach()
 
     def forward(
         self, z_id: torch.Tensor, expression: torch.Tensor, age_norm: torch.Tensor, refine: bool = True
@@ -239,7 +260,8 @@ class Decoder(nn.Module):
             out = out + (coef @ self.basis.flatten(1).to(coef.dtype)).view_as(out)  # fp16 in ONNX files
         out = out * self.scale  # (B, 1, H, W) mm
         if self.refine_radius and refine:  # `refine=False`: the map the stage reads (what `fit_refine` fits on)
-            out = refine_apply(out, self.refine_weights, self.refine_radius)
+            baked = self.refine_map if self.refine_map.numel() else None
+            out = refine_apply(out, self.refine_weights, self.refine_radius, baked)
         return out
 
 

@@ -123,6 +123,8 @@ def export_onnx(
         raise ShapeError(f"part must be one of {sorted(PARTS)}, got {part!r}")
     cfg = model.config
     module = copy.deepcopy(getattr(model, part)).cpu().float().eval()
+    if hasattr(module, "freeze_refine"):  # the output stage's per-texel weights as a constant of the graph
+        module.freeze_refine()
     half = bool(half_basis) and getattr(module, "basis", None) is not None
     if half:  # (re-registered persistent: the encoder's tied copy is not, and would be traced as a folded constant)
         basis = module.basis.half()

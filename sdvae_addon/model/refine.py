@@ -1,12 +1,14 @@
 """The decoder's local output stage (`ModelConfig.refine_radius`), fitted in closed form after training.
 
-A linear path reconstructs a map as its projection on K basis maps: every furrow comes out blurred and shallower
-than it is, and nothing in the decoder sees that map to sharpen it (the convolutions run beside the linear path, not
-after it). The stage replaces each decoded texel by a linear function of the decoded map's (2R+1)² neighbourhood,
-its signed square, its magnitude and 1 (`net.refine_features`), with weights per block of an L × L grid, bilinear
-between block centres when applied. The weights are least squares over identities drawn fresh from the corpus'
-training stream (never a corpus identity; captures as the corpus stores them), each block's pulled towards the
-weights pooled over the whole face by a ridge, so a block with little face in it falls back to the pooled ones.
+A linear path reconstructs a map as its projection on K basis maps (furrows blurred, and fine grain the basis cannot
+tell to be the person's), and nothing in the decoder sees that map to correct it (the convolutions run beside the
+linear path, not after it). The stage replaces each decoded texel by a linear function of the decoded map's
+(2R+1)² neighbourhood, its signed square, its magnitude and 1 (`net.refine_features`), with weights per block of an
+L × L grid, bilinear between block centres when applied. The weights are least squares over identities drawn fresh
+from the corpus' training stream (never a corpus identity; captures as the corpus stores them), each block's pulled
+towards the weights pooled over the whole face by a ridge, so a block with little face in it falls back to the
+pooled ones.
+Measured, it corrects partly by shrinking: it takes out grain and deepens the outlines it can place.
 
     python -m sdvae_addon refine --run runs/default/checkpoint.safetensors --data data/corpus \\
         --out runs/default/refined.safetensors --identities 200 --workers 2
