@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sdvae_addon.corpus.store import Corpus  # noqa: E402
 from sdvae_addon.model import checkpoint  # noqa: E402
 from sdvae_addon.model.baselines import corpus_pca  # noqa: E402
-from sdvae_addon.model.refine import _raw_decode  # noqa: E402
+from sdvae_addon.model.refine import decode_unstaged  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     pca, _ = corpus_pca(corpus, corpus.indices("train"), 128, mask)
     rows = corpus.indices("test")[np.asarray(args.maps)]
     x = corpus.maps(rows).astype(np.float32)
-    raw = _raw_decode(net, x, corpus.code[rows], corpus.age[rows])
+    raw = decode_unstaged(net, x, corpus.code[rows], corpus.age[rows])
     with torch.no_grad():
         from sdvae_addon.model.net import refine_apply
 

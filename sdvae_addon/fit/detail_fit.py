@@ -123,8 +123,8 @@ def fit_sdvae(
         e, g = energy(z, c, a)
         fitted = g[0, 0].numpy().astype(np.float32)
         if staged:
-            sharp = torch_generator(net, head, c0[0].numpy())(z, c, a)[0, 0].numpy()
-            fitted = blend_measured(sharp, fitted, mask)
+            with_stage = torch_generator(net, head, c0[0].numpy())(z, c, a)[0, 0].numpy()
+            fitted = blend_measured(with_stage, fitted, mask)
     rmse = float(np.sqrt(np.mean((fitted - target_mm)[mask] ** 2))) if mask.any() else float("nan")
     stats = {"energy": float(e), "rmse_valid_mm": rmse, "evaluations": calls[0]}
     age = _unnormalise(float(a.detach())) if fit_age else float(config.age_years)

@@ -454,19 +454,11 @@ def fit_edit_head(
 def stream_identities(corpus, count: int, workers: int = 1, seed: int | None = None, progress=None):
     """(source, targets, age) of `count` fresh identities of the corpus' training stream (`model.stream`), in
     order: the neutral capture and the captures at every expression."""
-    from .stream import GeneratorSettings, IdentityStream, stream_seed
+    from .stream import stream_items
 
-    settings = GeneratorSettings.of_corpus(corpus, stream_seed(corpus, seed))
-    with IdentityStream(settings, workers=workers) as s:
-        ahead = max(2 * workers, 1)
-        for i in range(count):
-            s.request(range(i, min(i + ahead + 1, count)))
-            item = s.get(i)
-            s.keep_only([])
-            if progress is not None:
-                progress(i + 1, count)
-            maps = np.asarray(item["maps"], np.float32)
-            yield maps[0], maps, float(item["ages"][0])  # captured targets: the neutral's own change is 0
+    for item in stream_items(corpus, 0, count, workers, seed, progress):
+        maps = np.asarray(item["maps"], np.float32)
+        yield maps[0], maps, float(item["ages"][0])  # captured targets: the neutral's own change is 0
 
 
 def _expected_identity(args) -> tuple[np.ndarray, np.ndarray, float]:

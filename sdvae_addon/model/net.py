@@ -125,13 +125,18 @@ def refine_feature_count(radius: int) -> int:
     return (2 * radius + 1) ** 2 + 3
 
 
-def refine_features(x: torch.Tensor, radius: int) -> torch.Tensor:
-    """(B, 1, H, W) mm -> (B, F, H, W): the (2R+1)² neighbourhood (zero outside the map; row-major offsets),
-    the signed square x·|x|, |x| and 1 (`ModelConfig.refine_radius`). Shifted slices, not a convolution: no FLOPs."""
+def _refine_taps(x: torch.Tensor, radius: int) -> list[torch.Tensor]:
+    """The (2R+1)² shifted copies of (B, 1, H, W) x, row-major offsets, zero outside the map: shifted slices, no
+    FLOPs (the features `refine_features` stacks and `refine_apply` accumulates)."""
     h, w, r = x.shape[-2], x.shape[-1], int(radius)
     p = nn.functional.pad(x, (r, r, r, r))
-    taps = [p[:, :, dy : dy + h, dx : dx + w] for dy in range(2 * r + 1) for dx in range(2 * r + 1)]
-    return torch.cat([*taps, x * x.abs(), x.abs(), torch.ones_like(x)], dim=1)
+    return [p[:, :, dy : dy + h, dx : dx + w] for dy in range(2 * r + 1) for dx in range(2 * r + 1)]
+
+
+def refine_features(x: torch.Tensor, radius: int) -> torch.Tensor:
+    """(B, 1, H, W) mm -> (B, F, H, W): the (2R+1)² neighbourhood (`_refine_taps`), the signed square x·|x|, |x|
+    and 1 (`ModelConfig.refine_radius`)."""
+    return torch.cat([*_refine_taps(x, radius), x * x.abs(), x.abs(), torch.ones_like(x)], dim=1)
 
 
 def refine_identity(radius: int, blocks: int) -> torch.Tensor:
@@ -151,14 +156,11 @@ def refine_apply(x: torch.Tensor, weights: torch.Tensor, radius: int, weight_map
     """(B, 1, H, W) mm and (F, L, L) per-block weights -> (B, 1, H, W) mm: Σ_f feature_f · weight_f, the weights
     bilinear between block centres (`refine_weight_map`; or `weight_map`, (F, H, W), already so). Accumulated one
     feature at a time: no (B, F, H, W) stack (in ONNX a chain of multiply-adds on the map)."""
-    h, w, r = x.shape[-2], x.shape[-1], int(radius)
-    wmap = refine_weight_map(weights.to(x.dtype), h) if weight_map is None else weight_map.to(x.dtype)
-    p = nn.functional.pad(x, (r, r, r, r))
-    k = 2 * r + 1
-    out = x * x.abs() * wmap[k * k] + x.abs() * wmap[k * k + 1] + wmap[k * k + 2]
-    for i in range(k * k):
-        dy, dx = divmod(i, k)
-        out = out + p[:, :, dy : dy + h, dx : dx + w] * wmap[i]
+    wmap = refine_weight_map(weights.to(x.dtype), x.shape[-2]) if weight_map is None else weight_map.to(x.dtype)
+    n = (2 * int(radius) + 1) ** 2
+    out = x * x.abs() * wmap[n] + x.abs() * wmap[n + 1] + wmap[n + 2]
+    for i, tap in enumerate(_refine_taps(x, radius)):
+        out = out + tap * wmap[i]
     return out
 
 

@@ -69,7 +69,7 @@ class BlockSystem:
         return per_block.T.reshape(f, self.blocks, self.blocks).astype(np.float32)
 
 
-def _raw_decode(net, maps: np.ndarray, codes: np.ndarray, ages: np.ndarray):
+def decode_unstaged(net, maps: np.ndarray, codes: np.ndarray, ages: np.ndarray):
     """The decoder's map before the stage, from each map's own code (posterior mean), expression and age."""
     import torch
 
@@ -119,7 +119,7 @@ def fit_refine(
     for maps, codes, ages in batches:
         for s in range(0, len(maps), CHUNK):
             x = np.asarray(maps[s : s + CHUNK], np.float32)
-            raw = _raw_decode(net, x, codes[s : s + CHUNK], ages[s : s + CHUNK])
+            raw = decode_unstaged(net, x, codes[s : s + CHUNK], ages[s : s + CHUNK])
             system.add(refine_features(raw, cfg.refine_radius).numpy(), x, mask)
             sq += float((((raw[:, 0].numpy() - x) ** 2) * mask).sum())
             count += len(x)
@@ -150,7 +150,7 @@ def score(net, batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], mas
     for maps, codes, ages in batches:
         for s in range(0, len(maps), CHUNK):
             x = np.asarray(maps[s : s + CHUNK], np.float32)
-            raw = _raw_decode(net, x, codes[s : s + CHUNK], ages[s : s + CHUNK])
+            raw = decode_unstaged(net, x, codes[s : s + CHUNK], ages[s : s + CHUNK])
             with torch.no_grad():
                 out = refine_apply(raw, net.decoder.refine_weights, net.config.refine_radius)
             err["without"] += float((((raw[:, 0].numpy() - x) ** 2) * mask).sum())
@@ -168,16 +168,7 @@ def stream_batches(
     corpus, first: int, count: int, workers: int = 1, seed: int | None = None, progress: Callable | None = None
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(maps, codes, ages) of stream identities first .. first + count − 1, one identity (20 captures) at a time."""
-    from .stream import GeneratorSettings, IdentityStream, stream_seed
+    from .stream import stream_items
 
-    settings = GeneratorSettings.of_corpus(corpus, stream_seed(corpus, seed))
-    with IdentityStream(settings, workers=workers) as s:
-        ahead = max(2 * workers, 1)
-        last = first + count
-        for i in range(first, last):
-            s.request(range(i, min(i + ahead + 1, last)))
-            item = s.get(i)
-            s.keep_only([])
-            if progress is not None:
-                progress(i - first + 1, count)
-            yield np.asarray(item["maps"], np.float32), np.asarray(item["codes"]), np.asarray(item["ages"])
+    for item in stream_items(corpus, first, count, workers, seed, progress):
+        yield np.asarray(item["maps"], np.float32), np.asarray(item["codes"]), np.asarray(item["ages"])

@@ -206,6 +206,22 @@ class IdentityStream:
         self.close()
 
 
+def stream_items(corpus, first: int, count: int, workers: int = 1, seed: int | None = None, progress=None):
+    """The generated items (`IdentityStream.get`) of the corpus' training-stream identities first .. first + count − 1,
+    in order, a few requested ahead; for the closed-form fits (edit head, output stage). `progress(done, count)`."""
+    settings = GeneratorSettings.of_corpus(corpus, stream_seed(corpus, seed))
+    with IdentityStream(settings, workers=workers) as s:
+        ahead = max(2 * workers, 1)
+        last = first + count
+        for i in range(first, last):
+            s.request(range(i, min(i + ahead + 1, last)))
+            item = s.get(i)
+            s.keep_only([])
+            if progress is not None:
+                progress(i - first + 1, count)
+            yield item
+
+
 class StreamBatches:
     """The batches of the stream: maps (B, H, W) float32 mm, codes (B, E), ages (B,) years, for each step."""
 
